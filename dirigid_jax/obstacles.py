@@ -1,0 +1,408 @@
+"""Obstacles as signed distance fields: primitives, unions, exact ray entries, outward normals.
+
+Each primitive is a frozen pytree with three pure methods for a single query point:
+
+* ``sdf(x)``: signed distance, negative inside (the solid).
+* ``ray_entry(p, delta)``: ``(hit, t)`` for the segment ``p + t * delta``, ``t`` in [0, 1): the
+  exact fraction at which a segment starting *outside* first enters the solid. ``hit`` is False
+  when it does not (``t`` is then 1).
+* ``outward_normal(x)``: the outward unit normal, the normalised gradient of ``sdf`` (exact on faces; at
+  box edges and corners one of the adjacent face normals).
+
+Everything is written with safe norms and double-``where`` guards so that values *and* gradients
+stay finite for zero-length segments, points at a centre, and tangent rays.
+
+:func:`union` groups primitives. :func:`distance_and_normal` and :func:`project_onto_obstacles`
+(Eq. 9 of the paper) accept a primitive, a :class:`Union`, a sequence of primitives, or ``None``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol, Union as TypingUnion
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from dirigid_jax import _checks
+from dirigid_jax._math import safe_norm, safe_normalize, safe_sqrt
+from dirigid_jax._pytree import is_concrete, is_host_value, pytree_dataclass
+
+Vec3 = Float[Array, "3"]
+Scalar = Float[Array, ""]
+
+# Entries closer than this to the start of a ray (in units of the segment fraction) are treated
+# as starting on the surface; it only guards divisions, it never moves a hit.
+_TINY = 1e-30
+
+
+def _safe_div(a: Scalar, b: Scalar) -> Scalar:
+    ok = jnp.abs(b) > _TINY
+    return jnp.where(ok, a / jnp.where(ok, b, 1.0), jnp.inf)
+
+
+def _sphere_entry(m: Vec3, delta: Vec3, radius: Scalar) -> tuple[Bool[Array, ""], Scalar]:
+    """Entry of p + t*delta into the ball |x - c| <= r, with m = p - c, for p outside the ball."""
+    b = jnp.dot(m, delta)
+    c = jnp.dot(m, m) - radius**2
+    a = jnp.dot(delta, delta)
+    disc = b * b - a * c
+    hit = (c > 0) & (b < 0) & (disc > 0)
+    # Stable root: t = c / (-b + sqrt(disc)) (the smaller root, no division by a).
+    t = _safe_div(c, -b + safe_sqrt(disc))
+    return hit & (t < 1.0), jnp.where(hit, t, 1.0)
+
+
+def _cylinder_side_entry(
+    m: Vec3, delta: Vec3, axis: Vec3, radius: Scalar, s_min: Scalar, s_max: Scalar
+) -> tuple[Bool[Array, ""], Scalar]:
+    """Entry through the curved side of {|x_perp| <= r, s_min <= s <= s_max}, m = p - origin."""
+    m_perp = m - jnp.dot(m, axis) * axis
+    d_perp = delta - jnp.dot(delta, axis) * axis
+    hit, t = _sphere_entry_2d(m_perp, d_perp, radius)
+    s = jnp.dot(m + t * delta, axis)
+    hit = hit & (s >= s_min) & (s <= s_max)
+    return hit, jnp.where(hit, t, 1.0)
+
+
+def _sphere_entry_2d(m: Vec3, delta: Vec3, radius: Scalar) -> tuple[Bool[Array, ""], Scalar]:
+    # Same algebra as the sphere; the vectors are already projected onto the plane.
+    return _sphere_entry(m, delta, radius)
+
+
+def _as3(name: str, x: Any) -> Any:
+    if is_host_value(x):
+        return _checks.array(name, x, (3,))
+    return x
+
+
+def _as_scalar(name: str, x: Any, *, positive: bool = True) -> Any:
+    if is_host_value(x):
+        return _checks.scalar(name, x, minimum=0.0, strict=positive)
+    return x
+
+
+class Obstacle(Protocol):
+    def sdf(self, x: Vec3) -> Scalar: ...
+
+    def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]: ...
+
+    def outward_normal(self, x: Vec3) -> Vec3: ...
+
+
+class _Primitive:
+    """Shared method: the outward normal as the normalised SDF gradient."""
+
+    def sdf(self, x: Vec3) -> Scalar:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def outward_normal(self, x: Vec3) -> Vec3:
+        return safe_normalize(jax.grad(self.sdf)(x))
+
+
+@pytree_dataclass
+class Sphere(_Primitive):
+    """Solid ball of ``radius`` around ``center``."""
+
+    center: Vec3
+    radius: Scalar
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", _as3("Sphere.center", self.center))
+        object.__setattr__(self, "radius", _as_scalar("Sphere.radius", self.radius))
+
+    def sdf(self, x: Vec3) -> Scalar:
+        return safe_norm(x - self.center) - self.radius
+
+    def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
+        return _sphere_entry(p - self.center, delta, self.radius)
+
+
+@pytree_dataclass
+class Plane(_Primitive):
+    """Half-space below the plane through ``point``; ``normal`` points out of the solid."""
+
+    point: Vec3
+    normal: Vec3
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "point", _as3("Plane.point", self.point))
+        n = _as3("Plane.normal", self.normal)
+        if is_concrete(n):
+            length = float(jnp.linalg.norm(n))
+            if length < 1e-12:
+                raise ValueError("Plane.normal: expected a non-zero 3-vector")
+            n = n / length
+        object.__setattr__(self, "normal", n)
+
+    def sdf(self, x: Vec3) -> Scalar:
+        return jnp.dot(x - self.point, self.normal)
+
+    def outward_normal(self, x: Vec3) -> Vec3:
+        return self.normal
+
+    def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
+        s0 = self.sdf(p)
+        rate = jnp.dot(delta, self.normal)
+        t = _safe_div(s0, -rate)
+        hit = (s0 > 0) & (rate < 0) & (t < 1.0)
+        return hit, jnp.where(hit, t, 1.0)
+
+
+@pytree_dataclass
+class Capsule(_Primitive):
+    """Points within ``radius`` of the segment from ``a`` to ``b``."""
+
+    a: Vec3
+    b: Vec3
+    radius: Scalar
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "a", _as3("Capsule.a", self.a))
+        object.__setattr__(self, "b", _as3("Capsule.b", self.b))
+        object.__setattr__(self, "radius", _as_scalar("Capsule.radius", self.radius))
+
+    def sdf(self, x: Vec3) -> Scalar:
+        w = self.b - self.a
+        ww = jnp.dot(w, w)
+        s = jnp.clip(jnp.where(ww > 0, jnp.dot(x - self.a, w) / jnp.where(ww > 0, ww, 1.0), 0.0), 0.0, 1.0)
+        return safe_norm(x - (self.a + s * w)) - self.radius
+
+    def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
+        w = self.b - self.a
+        length = safe_norm(w)
+        axis = safe_normalize(w)
+        hits = []
+        ts = []
+        h, t = _cylinder_side_entry(p - self.a, delta, axis, self.radius, 0.0, length)
+        hits.append(h & (length > 0))
+        ts.append(t)
+        for end in (self.a, self.b):
+            h, t = _sphere_entry(p - end, delta, self.radius)
+            hits.append(h)
+            ts.append(t)
+        return _first(hits, ts)
+
+
+@pytree_dataclass
+class Cylinder(_Primitive):
+    """Finite solid cylinder with flat caps: ``|axial| <= half_length``, ``radial <= radius``."""
+
+    center: Vec3
+    axis: Vec3
+    radius: Scalar
+    half_length: Scalar
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", _as3("Cylinder.center", self.center))
+        axis = _as3("Cylinder.axis", self.axis)
+        if is_concrete(axis):
+            length = float(jnp.linalg.norm(axis))
+            if length < 1e-12:
+                raise ValueError("Cylinder.axis: expected a non-zero 3-vector")
+            axis = axis / length
+        object.__setattr__(self, "axis", axis)
+        object.__setattr__(self, "radius", _as_scalar("Cylinder.radius", self.radius))
+        object.__setattr__(self, "half_length", _as_scalar("Cylinder.half_length", self.half_length))
+
+    def sdf(self, x: Vec3) -> Scalar:
+        m = x - self.center
+        s = jnp.dot(m, self.axis)
+        rho = safe_norm(m - s * self.axis)
+        d = jnp.stack([rho - self.radius, jnp.abs(s) - self.half_length])
+        return jnp.minimum(jnp.max(d), 0.0) + safe_norm(jnp.maximum(d, 0.0))
+
+    def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
+        m = p - self.center
+        h_side, t_side = _cylinder_side_entry(
+            m, delta, self.axis, self.radius, -self.half_length, self.half_length
+        )
+        hits = [h_side]
+        ts = [t_side]
+        s0 = jnp.dot(m, self.axis)
+        rate = jnp.dot(delta, self.axis)
+        for sign in (1.0, -1.0):
+            # Cap plane sign*s = half_length, entered from sign*s > half_length.
+            above = sign * s0 - self.half_length
+            t = _safe_div(above, -sign * rate)
+            at = m + jnp.where(jnp.isfinite(t), t, 0.0) * delta
+            radial = safe_norm(at - jnp.dot(at, self.axis) * self.axis)
+            h = (above > 0) & (sign * rate < 0) & (t < 1.0) & (radial <= self.radius)
+            hits.append(h)
+            ts.append(jnp.where(h, t, 1.0))
+        return _first(hits, ts)
+
+
+@pytree_dataclass
+class Box(_Primitive):
+    """Oriented box: ``center``, ``half_extents`` along the columns of ``rotation``."""
+
+    center: Vec3
+    half_extents: Vec3
+    rotation: Float[Array, "3 3"] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", _as3("Box.center", self.center))
+        he = _as3("Box.half_extents", self.half_extents)
+        if is_concrete(he) and bool(jnp.any(he <= 0)):
+            raise ValueError("Box.half_extents: expected three positive numbers")
+        object.__setattr__(self, "half_extents", he)
+        rotation = self.rotation
+        if rotation is None:
+            rotation = np.eye(3)
+        if is_host_value(rotation):
+            rotation = _checks.array("Box.rotation", rotation, (3, 3))
+            _checks.rotations("Box.rotation", rotation)
+        object.__setattr__(self, "rotation", rotation)
+
+    def sdf(self, x: Vec3) -> Scalar:
+        local = self.rotation.T @ (x - self.center)
+        q = jnp.abs(local) - self.half_extents
+        return safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q), 0.0)
+
+    def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
+        lp = self.rotation.T @ (p - self.center)
+        ld = self.rotation.T @ delta
+        moving = jnp.abs(ld) > _TINY
+        inv = 1.0 / jnp.where(moving, ld, 1.0)
+        t1 = (-self.half_extents - lp) * inv
+        t2 = (self.half_extents - lp) * inv
+        inside_slab = jnp.abs(lp) <= self.half_extents
+        t_near = jnp.where(moving, jnp.minimum(t1, t2), jnp.where(inside_slab, -jnp.inf, jnp.inf))
+        t_far = jnp.where(moving, jnp.maximum(t1, t2), jnp.where(inside_slab, jnp.inf, -jnp.inf))
+        enter = jnp.max(t_near)
+        leave = jnp.min(t_far)
+        outside = self.sdf(p) > 0
+        hit = outside & (enter <= leave) & (enter >= 0.0) & (enter < 1.0)
+        return hit, jnp.where(hit, enter, 1.0)
+
+
+Primitive = TypingUnion[Sphere, Plane, Capsule, Cylinder, Box]
+
+
+@pytree_dataclass
+class Union(_Primitive):
+    """Union of primitives (solid where any of them is)."""
+
+    primitives: tuple[Primitive, ...]
+
+    def __post_init__(self) -> None:
+        prims = self.primitives
+        if isinstance(prims, (list, tuple)):
+            flat: list[Any] = []
+            for p in prims:
+                flat.extend(p.primitives if isinstance(p, Union) else [p])
+            object.__setattr__(self, "primitives", tuple(flat))
+
+    def sdf(self, x: Vec3) -> Scalar:
+        return jnp.min(jnp.stack([p.sdf(x) for p in self.primitives]))
+
+    def outward_normal(self, x: Vec3) -> Vec3:
+        return distance_and_normal(self, x)[1]
+
+    def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
+        hits, ts = zip(*[q.ray_entry(p, delta) for q in self.primitives], strict=True)
+        return _first(list(hits), list(ts))
+
+
+def union(*primitives: Primitive | Union) -> Union:
+    """The union of the given primitives (unions are flattened)."""
+    if not primitives:
+        raise ValueError("union: expected at least one primitive")
+    return Union(tuple(primitives))
+
+
+ObstacleSet = TypingUnion[Primitive, Union, Sequence[Primitive], None]
+
+
+def as_primitives(obstacles: Any) -> tuple[Primitive, ...]:
+    """Normalise ``None`` / a primitive / a :class:`Union` / a sequence into a tuple of primitives."""
+    if obstacles is None:
+        return ()
+    if isinstance(obstacles, Union):
+        return tuple(obstacles.primitives)
+    if isinstance(obstacles, (list, tuple)):
+        out: list[Any] = []
+        for o in obstacles:
+            out.extend(as_primitives(o))
+        return tuple(out)
+    if isinstance(obstacles, (Sphere, Plane, Capsule, Cylinder, Box)):
+        return (obstacles,)
+    raise ValueError(
+        "obstacles: expected None, a primitive (Sphere, Plane, Box, Capsule, Cylinder), a Union or "
+        f"a sequence of them, got {type(obstacles).__name__}"
+    )
+
+
+def _first(hits: list[Any], ts: list[Any]) -> tuple[Bool[Array, ""], Scalar]:
+    h = jnp.stack(hits)
+    t = jnp.where(h, jnp.stack(ts), 1.0)
+    return jnp.any(h), jnp.min(t)
+
+
+def distance_and_normal(obstacles: Any, x: Vec3) -> tuple[Scalar, Vec3]:
+    """Signed distance to the nearest primitive and its outward normal at ``x`` (one point)."""
+    prims = as_primitives(obstacles)
+    if not prims:
+        return jnp.asarray(jnp.inf, dtype=x.dtype), jnp.zeros_like(x)
+    d = jnp.stack([p.sdf(x) for p in prims])
+    n = jnp.stack([p.outward_normal(x) for p in prims])
+    k = jnp.argmin(d)
+    return d[k], n[k]
+
+
+def _project_one(prims: tuple[Primitive, ...], p: Vec3, v: Vec3, dt: Scalar) -> Vec3:
+    """Eq. 9 for one point: slide the part of the predicted step beyond the entry point."""
+    delta = v * dt
+    hits, lams, normals = [], [], []
+    for prim in prims:
+        s0 = prim.sdf(p)
+        n0 = prim.outward_normal(p)
+        inside = s0 <= 0.0
+        ray_hit, t = prim.ray_entry(p, delta)
+        hit = jnp.where(inside, jnp.dot(v, n0) < 0.0, ray_hit)
+        lam = jnp.where(inside, 0.0, t)
+        n_entry = prim.outward_normal(p + lam * delta)
+        hits.append(hit)
+        lams.append(jnp.where(hit, lam, jnp.inf))
+        normals.append(jnp.where(inside, n0, n_entry))
+    lam_all = jnp.stack(lams)
+    k = jnp.argmin(lam_all)
+    hit = jnp.stack(hits)[k]
+    lam = jnp.where(hit, lam_all[k], 1.0)
+    n = jnp.stack(normals)[k]
+    projected = v - (1.0 - lam) * jnp.dot(n, v) * n
+    return jnp.where(hit, projected, v)
+
+
+def project_velocities(
+    points: Float[Array, "P 3"], pdot: Float[Array, "P 3"], obstacles: Any, dt: Any
+) -> Float[Array, "P 3"]:
+    """Eq. 9 on all points (no validation; for use inside jitted code)."""
+    prims = as_primitives(obstacles)
+    if not prims:
+        return pdot
+    return jax.vmap(_project_one, in_axes=(None, 0, 0, None))(prims, points, pdot, dt)
+
+
+_project_jit = jax.jit(project_velocities)
+
+
+def project_onto_obstacles(
+    points: Float[Array, "P 3"], pdot: Float[Array, "P 3"], obstacles: Any, dt: float
+) -> Float[Array, "P 3"]:
+    """Obstacle-penetration projection of predicted point velocities (paper Eq. 9, DESIGN §4).
+
+    With the predicted step ``delta_i = pdot_i * dt``: if the segment ``p_i -> p_i + delta_i``
+    enters an obstacle at fraction ``lambda_i`` in [0, 1) (0 for a point on or inside the surface
+    moving inward) with outward unit normal ``n_i`` at the entry point, then
+    ``pdot_i <- (lambda_i I + (1 - lambda_i)(I - n_i n_i^T)) pdot_i``; otherwise it is unchanged.
+    """
+    dims: dict[str, int] = {}
+    pts = _checks.array("points", points, ("P", 3), dims)
+    vel = _checks.array("pdot", pdot, ("P", 3), dims)
+    step = _checks.scalar("dt", dt, minimum=0.0, strict=True)
+    as_primitives(obstacles)
+    return _project_jit(pts, vel, obstacles, step)
