@@ -166,9 +166,8 @@ def point_velocities(
         wt = jnp.exp(-params.k_trans * rho)
         wr = jnp.exp(-params.k_rot * rho)
         return jnp.sum(wt[..., None] * v[None, :, :] + wr[..., None] * rot, axis=1)
-    raise ValueError(
-        f"params: expected DirectionalRigidity or DiminishingRigidity, got {type(params).__name__}"
-    )
+    _check_model(params)
+    raise AssertionError("unreachable")
 
 
 def predict_velocities(
@@ -200,6 +199,14 @@ def _twist(name: str, twist: Any, num_grippers: int, batch: bool = False) -> jax
     return _checks.array(name, t, (*lead, num_grippers, 6), {})
 
 
+def _check_model(params: Any) -> None:
+    if not isinstance(params, (DirectionalRigidity, DiminishingRigidity)):
+        raise ValueError(
+            "params: expected DirectionalRigidity or DiminishingRigidity, got "
+            f"{type(params).__name__}"
+        )
+
+
 def _check_state(obj: DeformableObject, state: ObjectState) -> None:
     dims = {"P": obj.num_points, "G": obj.num_grippers}
     _checks.array("state.points", state.points, ("P", 3), dims)
@@ -216,6 +223,7 @@ def predict(
     dt: float = 0.01,
 ) -> Float[Array, "P 3"]:
     """Predicted point velocities (P, 3) for one gripper twist (G, 6) or (6G,)."""
+    _check_model(params)
     _check_state(obj, state)
     t = _twist("twist", twist, obj.num_grippers)
     as_primitives(obstacles)
@@ -231,6 +239,7 @@ def batch_predict(
     dt: float = 0.01,
 ) -> Float[Array, "N P 3"]:
     """Predicted point velocities (N, P, 3) for N candidate twists (N, G, 6), one jitted vmap."""
+    _check_model(params)
     _check_state(obj, state)
     t = _twist("twists", twists, obj.num_grippers, batch=True)
     as_primitives(obstacles)

@@ -354,25 +354,27 @@ def distance_and_normal(obstacles: Any, x: Vec3) -> tuple[Scalar, Vec3]:
 
 
 def _project_one(prims: tuple[Primitive, ...], p: Vec3, v: Vec3, dt: Scalar) -> Vec3:
-    """Eq. 9 for one point: slide the part of the predicted step beyond the entry point."""
+    """Eq. 9 for one point: slide the part of the predicted step beyond the entry point.
+
+    A point on or inside the union (its SDF, the minimum over primitives, is <= 0) uses the
+    union's outward normal at the point and lambda = 0 when moving inward. A point outside uses
+    the earliest exact ray entry over the primitives and the normal at that entry point.
+    """
     delta = v * dt
-    hits, lams, normals = [], [], []
-    for prim in prims:
-        s0 = prim.sdf(p)
-        n0 = prim.outward_normal(p)
-        inside = s0 <= 0.0
-        ray_hit, t = prim.ray_entry(p, delta)
-        hit = jnp.where(inside, jnp.dot(v, n0) < 0.0, ray_hit)
-        lam = jnp.where(inside, 0.0, t)
-        n_entry = prim.outward_normal(p + lam * delta)
-        hits.append(hit)
-        lams.append(jnp.where(hit, lam, jnp.inf))
-        normals.append(jnp.where(inside, n0, n_entry))
-    lam_all = jnp.stack(lams)
-    k = jnp.argmin(lam_all)
-    hit = jnp.stack(hits)[k]
-    lam = jnp.where(hit, lam_all[k], 1.0)
-    n = jnp.stack(normals)[k]
+    sdfs = jnp.stack([prim.sdf(p) for prim in prims])
+    k_in = jnp.argmin(sdfs)
+    n_in = jnp.stack([prim.outward_normal(p) for prim in prims])[k_in]
+    inside = sdfs[k_in] <= 0.0
+    entries = [prim.ray_entry(p, delta) for prim in prims]
+    ray_hits = jnp.stack([h for h, _ in entries])
+    ts = jnp.where(ray_hits, jnp.stack([t for _, t in entries]), jnp.inf)
+    k_ray = jnp.argmin(ts)
+    lam_ray = jnp.where(ray_hits[k_ray], ts[k_ray], 1.0)
+    entry = p + lam_ray * delta
+    n_ray = jnp.stack([prim.outward_normal(entry) for prim in prims])[k_ray]
+    hit = jnp.where(inside, jnp.dot(v, n_in) < 0.0, ray_hits[k_ray])
+    lam = jnp.where(inside, 0.0, lam_ray)
+    n = jnp.where(inside, n_in, n_ray)
     projected = v - (1.0 - lam) * jnp.dot(n, v) * n
     return jnp.where(hit, projected, v)
 

@@ -1,0 +1,44 @@
+"""Random but reproducible configurations shared by the tests (built from the public API)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+import dirigid_jax as dj
+
+
+def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    return Rotation.random(n, random_state=int(rng.integers(1 << 31))).as_matrix()
+
+
+def rope_case(rng: np.random.Generator, num_points: int = 12, grippers: int = 2, slack: float = 0.0):
+    """A rope with one or two end grippers; ``slack`` > 0 bends and compresses it."""
+    rest_pos = dj.rope_rest_positions(num_points, 0.02)
+    rest = dj.euclidean_rest_distances(rest_pos)
+    held = [[0]] if grippers == 1 else [[0], [num_points - 1]]
+    grasp = dj.grasp_from_indices(num_points, held)
+    pts = rest_pos.copy()
+    if slack > 0:
+        s = np.linspace(0, 1, num_points)
+        pts[:, 0] *= 1.0 - slack
+        pts[:, 1] += slack * 0.1 * np.sin(np.pi * s)
+    pts = pts + 0.002 * rng.standard_normal(pts.shape)
+    rot = random_rotations(rng, grippers)
+    pos = pts[[h[0] for h in held]] + 0.01 * rng.standard_normal((grippers, 3))
+    return pts, rest, grasp, pos, rot
+
+
+def cloth_case(rng: np.random.Generator, nx: int = 6, ny: int = 5, slack: float = 0.0):
+    """A cloth held at two corners of one edge by radius grasps (several points each)."""
+    rest_pos = dj.cloth_rest_positions(nx, ny, 0.3, 0.25)
+    rest = dj.euclidean_rest_distances(rest_pos)
+    corners = rest_pos[[0, (nx - 1) * ny]]
+    grasp = dj.grasp_from_radius(rest_pos, corners, 0.07)
+    pts = rest_pos.copy()
+    if slack > 0:
+        pts[:, 0] *= 1.0 - slack
+        pts[:, 2] += slack * 0.1 * np.sin(np.pi * pts[:, 0] / 0.3)
+    pts = pts + 0.002 * rng.standard_normal(pts.shape)
+    rot = random_rotations(rng, 2)
+    return pts, rest, grasp, corners.copy(), rot

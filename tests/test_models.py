@@ -1,0 +1,238 @@
+"""Both Jacobian models against the NumPy loop references; gradients; singular points; properties."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jax.test_util import check_grads
+
+import dirigid_jax as dj
+from dirigid_jax import obstacles as ob
+from dirigid_jax.models import directional_terms
+from tests import reference as ref
+from tests.helpers import cloth_case, rope_case
+
+# Float64 agreement with the loop reference: only summation order differs.
+REFERENCE_TOL = 1e-10
+
+
+def _cases():
+    rng = np.random.default_rng(0)
+    out = []
+    for kind, grippers, slack in [
+        ("rope", 1, 0.0), ("rope", 1, 0.3), ("rope", 2, 0.0), ("rope", 2, 0.4),
+        ("cloth", 2, 0.0), ("cloth", 2, 0.3),
+    ]:
+        for zero_twist in (False, True):
+            if kind == "rope":
+                pts, rest, grasp, pos, rot = rope_case(rng, 11, grippers, slack)
+            else:
+                pts, rest, grasp, pos, rot = cloth_case(rng, slack=slack)
+            g = grasp.shape[0]
+            twist = np.zeros((g, 6)) if zero_twist else rng.standard_normal((g, 6)) * 0.1
+            out.append((pts, rest, grasp, pos, rot, twist))
+    return out
+
+
+CASES = _cases()
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_directional_jacobian_matches_reference(case):
+    pts, rest, grasp, pos, rot, twist = CASES[case]
+    for k in [(4.0, 10.0, 20.0), (2.5, 3.0, 10.0), (0.0, 0.0, 0.0)]:
+        got = np.asarray(dj.directional_rigidity_jacobian(pts, rest, grasp, pos, rot, twist, *k))
+        want = ref.directional_jacobian(pts, rest, grasp, pos, rot, twist, *k)
+        assert got.shape == (3 * len(pts), 6 * len(grasp))
+        np.testing.assert_allclose(got, want, atol=REFERENCE_TOL, rtol=0)
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_diminishing_jacobian_matches_reference(case):
+    pts, rest, grasp, pos, rot, _ = CASES[case]
+    for k in [(10.0, 10.0), (14.0, 3.0)]:
+        got = np.asarray(dj.diminishing_rigidity_jacobian(pts, rest, grasp, pos, rot, *k))
+        want = ref.diminishing_jacobian(pts, rest, grasp, pos, rot, *k)
+        np.testing.assert_allclose(got, want, atol=REFERENCE_TOL, rtol=0)
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_predict_equals_jacobian_times_twist(case):
+    pts, rest, grasp, pos, rot, twist = CASES[case]
+    obj = dj.DeformableObject.create(rest, grasp)
+    state = dj.ObjectState.create(pts, pos, rot)
+    for params, jac in [
+        (dj.DirectionalRigidity(4.0, 10.0, 20.0),
+         ref.directional_jacobian(pts, rest, grasp, pos, rot, twist, 4.0, 10.0, 20.0)),
+        (dj.DiminishingRigidity(10.0, 10.0),
+         ref.diminishing_jacobian(pts, rest, grasp, pos, rot, 10.0, 10.0)),
+    ]:
+        got = np.asarray(dj.predict(params, obj, state, twist))
+        np.testing.assert_allclose(got.ravel(), jac @ twist.ravel(), atol=REFERENCE_TOL, rtol=0)
+        # Flattened (6G,) twists are accepted too.
+        flat = np.asarray(dj.predict(params, obj, state, twist.ravel()))
+        np.testing.assert_array_equal(flat, got)
+
+
+def test_batch_predict_matches_single():
+    pts, rest, grasp, pos, rot, _ = CASES[10]
+    obj = dj.DeformableObject.create(rest, grasp)
+    state = dj.ObjectState.create(pts, pos, rot)
+    twists = np.random.default_rng(1).standard_normal((7, 2, 6)) * 0.1
+    obs = ob.union(ob.Plane([0, 0, -0.001], [0, 0, 1]), ob.Sphere([0.15, 0.1, 0.05], 0.04))
+    params = dj.DirectionalRigidity()
+    batch = np.asarray(dj.batch_predict(params, obj, state, twists, obs, 0.05))
+    assert batch.shape == (7, len(pts), 3)
+    for n in range(7):
+        single = np.asarray(dj.predict(params, obj, state, twists[n], obs, 0.05))
+        np.testing.assert_allclose(batch[n], single, atol=1e-12, rtol=0)
+
+
+def test_stretch_ratio_matches_reference_and_chunks():
+    rng = np.random.default_rng(2)
+    pts, rest, *_ = cloth_case(rng)
+    pts = pts * np.array([1.2, 0.9, 1.0])
+    want = ref.stretch_ratio(pts, rest)
+    for chunk in (1, 7, 30, 256):
+        got = float(dj.stretch_ratio(pts, rest, chunk=chunk))
+        assert abs(got - want) < REFERENCE_TOL
+
+
+# ---------------------------------------------------------------------------------------------
+# Gradients
+# ---------------------------------------------------------------------------------------------
+
+
+def _setup(case=4):
+    pts, rest, grasp, pos, rot, twist = CASES[case]
+    obj = dj.DeformableObject.create(rest, grasp)
+    return obj, jnp.asarray(pts), jnp.asarray(pos), jnp.asarray(rot), jnp.asarray(twist)
+
+
+OBSTACLES = ob.union(
+    ob.Plane([0.0, 0.0, -0.004], [0.0, 0.0, 1.0]),
+    ob.Sphere([0.1, 0.03, 0.0], 0.02),
+    ob.Box([0.05, -0.05, 0.0], [0.02, 0.03, 0.02], np.eye(3)),
+    ob.Capsule([0.15, -0.02, -0.02], [0.15, 0.02, 0.03], 0.01),
+    ob.Cylinder([0.2, 0.0, 0.0], [0.0, 1.0, 0.0], 0.01, 0.05),
+)
+
+
+@pytest.mark.parametrize("params", [dj.DirectionalRigidity(), dj.DiminishingRigidity()])
+@pytest.mark.parametrize("obstacles", [None, OBSTACLES])
+def test_predict_gradients_match_finite_differences(params, obstacles):
+    obj, pts, pos, rot, twist = _setup()
+
+    def f_twist(t):
+        return dj.predict_velocities(params, obj, dj.ObjectState(pts, pos, rot), t, obstacles, 0.05)
+
+    def f_points(p):
+        return dj.predict_velocities(params, obj, dj.ObjectState(p, pos, rot), twist, obstacles, 0.05)
+
+    check_grads(f_twist, (twist,), order=1, modes=("fwd", "rev"), eps=1e-6)
+    check_grads(f_points, (pts,), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+def test_gradients_with_respect_to_parameters():
+    obj, pts, pos, rot, twist = _setup(6)
+    state = dj.ObjectState(pts, pos, rot)
+
+    def f(k):
+        return dj.predict_velocities(dj.DirectionalRigidity(k[0], k[1], k[2]), obj, state, twist)
+
+    check_grads(f, (jnp.array([4.0, 10.0, 20.0]),), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+def _all_finite(tree):
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree))
+
+
+@pytest.mark.parametrize("obstacles", [None, OBSTACLES])
+def test_finite_at_zero_twist_held_and_coincident_points(obstacles):
+    obj, pts, pos, rot, _ = _setup(6)
+    params = dj.DirectionalRigidity()
+    # Coincident points: point 1 on top of held point 0; gripper centred on the held point.
+    pts = pts.at[1].set(pts[0])
+    pos = pos.at[0].set(pts[0])
+    zero = jnp.zeros((2, 6))
+
+    def f(t, p, k):
+        prm = dj.DirectionalRigidity(k[0], k[1], k[2])
+        return dj.predict_velocities(prm, obj, dj.ObjectState(p, pos, rot), t, obstacles, 0.01)
+
+    k = jnp.array([params.k_g, params.k_D, params.k_r])
+    for t in (zero, zero.at[0, 0].set(1e-9), jnp.ones((2, 6)) * 0.1):
+        assert _all_finite(f(t, pts, k))
+        assert _all_finite(jax.jacfwd(f, argnums=(0, 1, 2))(t, pts, k))
+        assert _all_finite(jax.jacrev(f, argnums=(0, 1, 2))(t, pts, k))
+    # Every point coincident (a rope collapsed to a point): still finite.
+    same = jnp.broadcast_to(pts[0], pts.shape)
+    assert _all_finite(jax.jacrev(f, argnums=(0, 1))(zero, same, k))
+    # k_D = 0 with coincident points: 0 ** 0 = 1, finite derivative in k_D.
+    k0 = k.at[1].set(0.0)
+    assert _all_finite(jax.jacrev(f, argnums=2)(jnp.ones((2, 6)), same, k0))
+
+
+# ---------------------------------------------------------------------------------------------
+# Properties
+# ---------------------------------------------------------------------------------------------
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["rope1", "rope2", "cloth"]),
+    slack=st.floats(0.0, 0.6),
+    k=st.tuples(st.floats(0, 20), st.floats(0, 20), st.floats(0, 40)),
+)
+def test_weight_ranges(seed, kind, slack, k):
+    rng = np.random.default_rng(seed)
+    if kind == "cloth":
+        pts, rest, grasp, pos, rot = cloth_case(rng, slack=slack)
+    else:
+        pts, rest, grasp, pos, rot = rope_case(rng, 9, 1 if kind == "rope1" else 2, slack)
+    obj = dj.DeformableObject.create(rest, grasp)
+    theta = np.asarray(obj.geometry.theta)
+    np.testing.assert_allclose(theta.sum(axis=1), 1.0, atol=1e-12)
+    assert np.all((theta >= 0) & (theta <= 1))
+    twist = jnp.asarray(rng.standard_normal((grasp.shape[0], 6)))
+    alpha, beta, w_r = directional_terms(dj.DirectionalRigidity(*k), obj.geometry, jnp.asarray(pts), twist)
+    alpha, beta, w_r = map(np.asarray, (alpha, beta, w_r))
+    assert np.all((alpha > 0) & (alpha <= 1))
+    assert np.all((beta >= 0) & (beta <= 1))
+    assert np.all((w_r > 0) & (w_r <= 1))
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n=st.integers(2, 40),
+    spacing=st.floats(0.005, 0.1),
+    speed=st.floats(1e-3, 1.0),
+    direction=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(
+        lambda d: np.linalg.norm(d) > 0.1
+    ),
+)
+def test_pulling_taut_rope_away_moves_every_point_with_gripper(n, spacing, speed, direction):
+    d = np.asarray(direction) / np.linalg.norm(direction)
+    rest_pos = dj.rope_rest_positions(n, spacing, direction=d)
+    obj = dj.DeformableObject.create(dj.euclidean_rest_distances(rest_pos), dj.grasp_from_indices(n, [[0]]))
+    state = dj.ObjectState.create(rest_pos, rest_pos[:1], np.eye(3)[None])
+    v = -speed * d  # away from the rope, along its axis
+    twist = np.concatenate([v, np.zeros(3)])[None]
+    pdot = np.asarray(dj.predict(dj.DirectionalRigidity(), obj, state, twist))
+    np.testing.assert_allclose(pdot, np.broadcast_to(v, pdot.shape), atol=1e-9 * speed + 1e-12)
+
+
+def test_pushing_slack_rope_moves_far_points_less():
+    """The directional effect of Fig. 1: pushing toward the rope transmits less than pulling."""
+    rest_pos = dj.rope_rest_positions(20, 0.02)
+    obj = dj.DeformableObject.create(dj.euclidean_rest_distances(rest_pos), dj.grasp_from_indices(20, [[0]]))
+    state = dj.ObjectState.create(rest_pos, rest_pos[:1], np.eye(3)[None])
+    pull = np.asarray(dj.predict(dj.DirectionalRigidity(), obj, state, [[-0.1, 0, 0, 0, 0, 0]]))
+    push = np.asarray(dj.predict(dj.DirectionalRigidity(), obj, state, [[0.1, 0, 0, 0, 0, 0]]))
+    assert np.all(np.abs(push[1:, 0]) < np.abs(pull[1:, 0]))
+    assert np.all(np.diff(np.abs(push[1:, 0])) < 0)  # diminishing along the rope

@@ -1,0 +1,172 @@
+"""SDF primitives: signs, unit normals, exact ray entries vs a brute-force march, Eq. 9."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+import dirigid_jax as dj
+from dirigid_jax import obstacles as ob
+from tests import reference as ref
+
+# Bisection in the brute-force march resolves the entry fraction to ~1e-15; the normal from
+# central differences (h = 1e-7) carries ~1e-8 error, which bounds the projected velocity error.
+MARCH_TOL = 1e-6
+# Rounding of the exact entry point onto the surface.
+SURFACE_TOL = 1e-9
+
+ROT = Rotation.from_euler("xyz", [0.3, -0.5, 0.9]).as_matrix()
+
+PRIMS = {
+    "sphere": (ob.Sphere([0.1, 0.0, 0.2], 0.15), lambda x: ref.sdf_sphere(x, np.array([0.1, 0.0, 0.2]), 0.15)),
+    "plane": (ob.Plane([0, 0, -0.1], [0.2, 0.1, 1.0]), lambda x: ref.sdf_plane(x, np.array([0, 0, -0.1]), np.array([0.2, 0.1, 1.0]))),
+    "capsule": (ob.Capsule([-0.1, 0.0, 0.0], [0.2, 0.1, 0.1], 0.08), lambda x: ref.sdf_capsule(x, np.array([-0.1, 0.0, 0.0]), np.array([0.2, 0.1, 0.1]), 0.08)),
+    "cylinder": (ob.Cylinder([0.0, 0.1, 0.0], [0.3, 0.0, 1.0], 0.1, 0.2), lambda x: ref.sdf_cylinder(x, np.array([0.0, 0.1, 0.0]), np.array([0.3, 0.0, 1.0]), 0.1, 0.2)),
+    "box": (ob.Box([0.0, 0.0, 0.1], [0.1, 0.2, 0.05], ROT), lambda x: ref.sdf_box(x, np.array([0.0, 0.0, 0.1]), np.array([0.1, 0.2, 0.05]), ROT)),
+}
+
+
+def _center(name):
+    prim = PRIMS[name][0]
+    return np.asarray(getattr(prim, "center", getattr(prim, "point", getattr(prim, "a", None))))
+
+
+@pytest.mark.parametrize("name", list(PRIMS))
+def test_sdf_matches_reference_and_normals_are_unit(name):
+    prim, f = PRIMS[name]
+    rng = np.random.default_rng(0)
+    xs = _center(name) + rng.uniform(-0.4, 0.4, (200, 3))
+    got = np.asarray(jax.vmap(prim.sdf)(jnp.asarray(xs)))
+    want = np.array([f(x) for x in xs])
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert (got < 0).any() and (got > 0).any()
+    n = np.asarray(jax.vmap(prim.outward_normal)(jnp.asarray(xs)))
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+    # Outward: stepping along the normal increases the signed distance.
+    got2 = np.asarray(jax.vmap(prim.sdf)(jnp.asarray(xs + 1e-4 * n)))
+    assert np.all(got2 > got)
+
+
+@pytest.mark.parametrize("name", list(PRIMS))
+def test_ray_entry_matches_brute_force_march(name):
+    prim, f = PRIMS[name]
+    rng = np.random.default_rng(1)
+    c = _center(name)
+    checked = hits = 0
+    for _ in range(60):
+        p = c + rng.uniform(-0.5, 0.5, 3)
+        if f(p) <= 0.01:
+            continue
+        aim = c + rng.uniform(-0.1, 0.1, 3) - p
+        delta = aim * rng.uniform(0.2, 1.6)
+        hit, t = prim.ray_entry(jnp.asarray(p), jnp.asarray(delta))
+        t_ref = ref.march_entry(f, p, delta)
+        checked += 1
+        if t_ref is None:
+            assert not bool(hit)
+        else:
+            hits += 1
+            assert bool(hit)
+            assert abs(float(t) - t_ref) < 1e-9
+            assert abs(float(prim.sdf(jnp.asarray(p + float(t) * delta)))) < SURFACE_TOL
+    assert checked > 20 and hits > 5 and hits < checked
+
+
+def test_project_onto_obstacles_matches_brute_force_union():
+    prims = [PRIMS[k][0] for k in PRIMS]
+    fs = [PRIMS[k][1] for k in PRIMS]
+    obs = ob.union(*prims)
+
+    def f(x):
+        return ref.union_sdf(x, fs)
+
+    rng = np.random.default_rng(2)
+    pts, vel = [], []
+    while len(pts) < 60:
+        p = rng.uniform(-0.5, 0.5, 3)
+        if f(p) <= 0.01 and len(pts) % 5:
+            continue
+        target = _center(list(PRIMS)[len(pts) % 5]) + rng.uniform(-0.05, 0.05, 3)
+        pts.append(p)
+        vel.append((target - p) * rng.uniform(0.3, 2.0) / 0.1)
+    pts, vel = np.array(pts), np.array(vel)
+    got = np.asarray(dj.project_onto_obstacles(pts, vel, obs, 0.1))
+    want = np.array([ref.project_point(f, p, v, 0.1) for p, v in zip(pts, vel, strict=True)])
+    np.testing.assert_allclose(got, want, atol=MARCH_TOL * np.abs(vel).max())
+    changed = np.linalg.norm(got - vel, axis=1) > 1e-9
+    assert changed.sum() > 10 and (~changed).sum() > 3
+
+
+def test_point_inside_moving_inward_slides_and_outward_is_unchanged():
+    plane = ob.Plane([0, 0, 0], [0, 0, 1])
+    pts = np.array([[0.0, 0, -0.01], [0.0, 0, 0.0], [0.0, 0, -0.01]])
+    vel = np.array([[1.0, 0, -1], [1.0, 2, -3], [1.0, 0, 1]])
+    got = np.asarray(dj.project_onto_obstacles(pts, vel, plane, 0.01))
+    np.testing.assert_allclose(got, [[1, 0, 0], [1, 2, 0], [1, 0, 1]], atol=1e-15)
+
+
+def test_no_obstacles_is_identity_and_zero_velocity_is_finite():
+    pts = np.zeros((3, 3))
+    vel = np.ones((3, 3))
+    np.testing.assert_array_equal(dj.project_onto_obstacles(pts, vel, None, 0.01), vel)
+    sphere = ob.Sphere([0, 0, 0.5], 0.1)
+
+    def f(v):
+        return ob.project_velocities(jnp.asarray(pts), v, sphere, 0.01)
+
+    g = jax.jacrev(f)(jnp.zeros((3, 3)))
+    assert bool(jnp.all(jnp.isfinite(g)))
+    # A query exactly at a sphere's centre: normal is 0, value and gradient stay finite.
+    h = jax.jacrev(lambda x: ob.project_velocities(x, jnp.ones((1, 3)), sphere, 0.01))(jnp.array([[0, 0, 0.5]]))
+    assert bool(jnp.all(jnp.isfinite(h)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    name=st.sampled_from(list(PRIMS)),
+    p=st.tuples(*[st.floats(-0.6, 0.6)] * 3),
+    v=st.tuples(*[st.floats(-3, 3)] * 3),
+)
+def test_projected_step_never_ends_inside(name, p, v):
+    prim, _ = PRIMS[name]
+    p = np.asarray(p)
+    if float(prim.sdf(jnp.asarray(p))) < 0:
+        return
+    v = np.asarray(v)
+    dt = 0.1
+    out = np.asarray(dj.project_onto_obstacles(p[None], v[None], prim, dt))[0]
+    end = p + out * dt
+    assert float(prim.sdf(jnp.asarray(end))) >= -SURFACE_TOL
+
+
+def test_constructors_validate():
+    with pytest.raises(ValueError, match="Sphere.radius"):
+        ob.Sphere([0, 0, 0], -1.0)
+    with pytest.raises(ValueError, match="Sphere.center"):
+        ob.Sphere([0, 0], 1.0)
+    with pytest.raises(ValueError, match="Plane.normal"):
+        ob.Plane([0, 0, 0], [0, 0, 0])
+    with pytest.raises(ValueError, match="Box.rotation"):
+        ob.Box([0, 0, 0], [1, 1, 1], np.ones((3, 3)))
+    with pytest.raises(ValueError, match="Box.half_extents"):
+        ob.Box([0, 0, 0], [1, -1, 1])
+    with pytest.raises(ValueError, match="Cylinder.center"):
+        ob.Cylinder([0, 0, np.nan], [0, 0, 1], 0.1, 0.2)
+    with pytest.raises(ValueError, match="obstacles"):
+        dj.project_onto_obstacles(np.zeros((2, 3)), np.zeros((2, 3)), "table", 0.01)
+    with pytest.raises(ValueError, match="dt"):
+        dj.project_onto_obstacles(np.zeros((2, 3)), np.zeros((2, 3)), None, -0.01)
+    with pytest.raises(ValueError, match="pdot"):
+        dj.project_onto_obstacles(np.zeros((2, 3)), np.zeros((3, 3)), None, 0.01)
+
+
+def test_distance_and_normal_of_union():
+    obs = ob.union(ob.Sphere([0, 0, 0], 0.1), ob.Plane([0, 0, -1], [0, 0, 1]))
+    d, n = ob.distance_and_normal(obs, jnp.array([0.3, 0.0, 0.0]))
+    assert abs(float(d) - 0.2) < 1e-12
+    np.testing.assert_allclose(n, [1, 0, 0], atol=1e-12)
