@@ -83,7 +83,8 @@ def array(
     else:
         out = jnp.asarray(x, dtype=dtype)
     if finite and is_concrete(x) and jnp.issubdtype(out.dtype, jnp.floating):
-        if not bool(jnp.all(jnp.isfinite(out))):
+        ok = np.all(np.isfinite(x)) if isinstance(x, np.ndarray) else jnp.all(jnp.isfinite(out))
+        if not bool(ok):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return out
 

@@ -178,7 +178,9 @@ def grasp_geometry(
     any_held = jnp.any(held, axis=1, keepdims=True)
     n_held = jnp.maximum(jnp.sum(held, axis=1, keepdims=True), 1)
     inv = 1.0 / jnp.where(held, 1.0, rho)
-    theta = jnp.where(any_held, held / n_held, inv / jnp.sum(inv, axis=1, keepdims=True))
+    theta = jnp.where(
+        any_held, (held / n_held).astype(rho.dtype), inv / jnp.sum(inv, axis=1, keepdims=True)
+    )
     return GraspGeometry(closest=closest, rho=rho, theta=theta)
 
 

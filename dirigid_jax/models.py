@@ -24,6 +24,7 @@ from typing import Any, TypeAlias
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from dirigid_jax import _checks
@@ -185,18 +186,38 @@ def predict_velocities(
     return pdot
 
 
-_predict_jit = jax.jit(predict_velocities)
-_batch_predict_jit = jax.jit(
-    jax.vmap(predict_velocities, in_axes=(None, None, None, 0, None, None))
-)
+def _checked(params, obj, state, twist, obstacles, dt):  # type: ignore[no-untyped-def]
+    # The finiteness check of the twist rides along in the same compiled call, so validation
+    # costs no extra dispatch: the caller raises if ``ok`` is False.
+    return predict_velocities(params, obj, state, twist, obstacles, dt), jnp.all(jnp.isfinite(twist))
 
 
-def _twist(name: str, twist: Any, num_grippers: int, batch: bool = False) -> jax.Array:
-    lead: tuple[str, ...] = ("N",) if batch else ()
+_predict_jit = jax.jit(_checked)
+_batch_predict_jit = jax.jit(jax.vmap(_checked, in_axes=(None, None, None, 0, None, None)))
+
+
+def _twist(name: str, twist: Any, num_grippers: int, batch: bool = False) -> Any:
+    lead = 1 if batch else 0
     t = twist if hasattr(twist, "shape") else jnp.asarray(twist)
-    if t.shape[len(lead) :] == (6 * num_grippers,):
-        t = jnp.reshape(jnp.asarray(t), (*t.shape[: len(lead)], num_grippers, 6))
-    return _checks.array(name, t, (*lead, num_grippers, 6), {})
+    if tuple(t.shape[lead:]) == (6 * num_grippers,):
+        t = jnp.reshape(t, (*t.shape[:lead], num_grippers, 6))
+    want = ("N",) * lead + (num_grippers, 6)
+    if len(t.shape) != len(want) or tuple(t.shape[lead:]) != (num_grippers, 6):
+        raise ValueError(
+            f"{name}: expected shape {'(N, ' if batch else '('}G, 6) with G = {num_grippers} "
+            f"(or {'(N, ' if batch else '('}6G,)), got {tuple(t.shape)}"
+        )
+    if isinstance(t, np.ndarray) and not np.issubdtype(t.dtype, np.floating):
+        t = t.astype(float)
+    return t
+
+
+def _dt(dt: Any) -> Any:
+    if isinstance(dt, (int, float)):
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt: expected a number > 0, got {dt}")
+        return float(dt)
+    return _checks.scalar("dt", dt, strict=True)
 
 
 def _check_model(params: Any) -> None:
@@ -208,10 +229,19 @@ def _check_model(params: Any) -> None:
 
 
 def _check_state(obj: DeformableObject, state: ObjectState) -> None:
-    dims = {"P": obj.num_points, "G": obj.num_grippers}
-    _checks.array("state.points", state.points, ("P", 3), dims)
-    _checks.array("state.gripper_pos", state.gripper_pos, ("G", 3), dims)
-    _checks.array("state.gripper_rot", state.gripper_rot, ("G", 3, 3), dims)
+    """Shape checks only (cheap); values were validated by ``ObjectState.create``."""
+    if not isinstance(obj, DeformableObject):
+        raise ValueError(f"obj: expected a DeformableObject, got {type(obj).__name__}")
+    if not isinstance(state, ObjectState):
+        raise ValueError(f"state: expected an ObjectState, got {type(state).__name__}")
+    num_p, num_g = obj.num_points, obj.num_grippers
+    for name, arr, want in (
+        ("state.points", state.points, (num_p, 3)),
+        ("state.gripper_pos", state.gripper_pos, (num_g, 3)),
+        ("state.gripper_rot", state.gripper_rot, (num_g, 3, 3)),
+    ):
+        if tuple(jnp.shape(arr)) != want:
+            raise ValueError(f"{name}: expected shape {want} for this object, got {jnp.shape(arr)}")
 
 
 def predict(
@@ -227,7 +257,10 @@ def predict(
     _check_state(obj, state)
     t = _twist("twist", twist, obj.num_grippers)
     as_primitives(obstacles)
-    return _predict_jit(params, obj, state, t, obstacles, _checks.scalar("dt", dt, strict=True))
+    out, ok = _predict_jit(params, obj, state, t, obstacles, _dt(dt))
+    if not bool(ok):
+        raise ValueError("twist: expected finite values, found NaN or inf")
+    return out
 
 
 def batch_predict(
@@ -243,9 +276,10 @@ def batch_predict(
     _check_state(obj, state)
     t = _twist("twists", twists, obj.num_grippers, batch=True)
     as_primitives(obstacles)
-    return _batch_predict_jit(
-        params, obj, state, t, obstacles, _checks.scalar("dt", dt, strict=True)
-    )
+    out, ok = _batch_predict_jit(params, obj, state, t, obstacles, _dt(dt))
+    if not bool(jnp.all(ok)):
+        raise ValueError("twists: expected finite values, found NaN or inf")
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -319,7 +353,7 @@ def directional_rigidity_jacobian(
 ) -> Float[Array, "3P 6G"]:
     """J(q, qdot, P) of the directional-rigidity model (Eq. 6-8, DESIGN §4), shape (3P, 6G)."""
     dims, p, rest, g, x, r = _raw_inputs(points, rest_distances, grasp, gripper_pos, gripper_rot)
-    t = _twist("twist", twist, dims["G"])
+    t = _checks.array("twist", _twist("twist", twist, dims["G"]), ("G", 6), dims)
     return _directional_jacobian(
         p, rest, g, x, r, t,
         _checks.scalar("k_g", k_g), _checks.scalar("k_D", k_D), _checks.scalar("k_r", k_r),

@@ -1,0 +1,45 @@
+"""Timing helpers shared by the benchmarks: medians of blocked calls after a warm-up."""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 3, inner: int = 1) -> float:
+    """Median wall time of ``fn()`` (blocked on its output), ``inner`` calls per sample."""
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            out = fn()
+        jax.block_until_ready(out)
+        samples.append((time.perf_counter() - t0) / inner)
+    return float(np.median(samples))
+
+
+def machine() -> dict[str, Any]:
+    dev = jax.devices()[0]
+    return {
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "processor": platform.processor() or platform.machine(),
+    }
+
+
+def write_json(path: str, payload: dict[str, Any]) -> None:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(payload, indent=2))
+    print(f"wrote {p}")
