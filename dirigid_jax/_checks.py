@@ -83,7 +83,8 @@ def array(
     else:
         out = jnp.asarray(x, dtype=dtype)
     if finite and is_concrete(x) and jnp.issubdtype(out.dtype, jnp.floating):
-        ok = np.all(np.isfinite(x)) if isinstance(x, np.ndarray) else jnp.all(jnp.isfinite(out))
+        # NumPy on the concrete value: never staged into a surrounding trace.
+        ok = np.all(np.isfinite(np.asarray(x, dtype=float)))
         if not bool(ok):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return out
@@ -97,7 +98,7 @@ def scalar(name: str, x: Any, *, minimum: float | None = 0.0, strict: bool = Fal
     if not jnp.issubdtype(out.dtype, jnp.floating):
         out = out.astype(float)
     if is_concrete(x):
-        v = float(out)
+        v = float(np.asarray(x, dtype=float))
         if not np.isfinite(v):
             raise ValueError(f"{name}: expected a finite number, got {v}")
         if minimum is not None:

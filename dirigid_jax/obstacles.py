@@ -131,10 +131,11 @@ class Plane(_Primitive):
         object.__setattr__(self, "point", _as3("Plane.point", self.point))
         n = _as3("Plane.normal", self.normal)
         if is_concrete(n):
-            length = float(jnp.linalg.norm(n))
+            nn = np.asarray(n, dtype=float)
+            length = float(np.linalg.norm(nn))
             if length < 1e-12:
                 raise ValueError("Plane.normal: expected a non-zero 3-vector")
-            n = n / length
+            n = jnp.asarray(nn / length, dtype=jnp.asarray(n).dtype)
         object.__setattr__(self, "normal", n)
 
     def sdf(self, x: Vec3) -> Scalar:
@@ -199,10 +200,11 @@ class Cylinder(_Primitive):
         object.__setattr__(self, "center", _as3("Cylinder.center", self.center))
         axis = _as3("Cylinder.axis", self.axis)
         if is_concrete(axis):
-            length = float(jnp.linalg.norm(axis))
+            an = np.asarray(axis, dtype=float)
+            length = float(np.linalg.norm(an))
             if length < 1e-12:
                 raise ValueError("Cylinder.axis: expected a non-zero 3-vector")
-            axis = axis / length
+            axis = jnp.asarray(an / length, dtype=jnp.asarray(axis).dtype)
         object.__setattr__(self, "axis", axis)
         object.__setattr__(self, "radius", _as_scalar("Cylinder.radius", self.radius))
         object.__setattr__(self, "half_length", _as_scalar("Cylinder.half_length", self.half_length))
@@ -246,7 +248,7 @@ class Box(_Primitive):
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _as3("Box.center", self.center))
         he = _as3("Box.half_extents", self.half_extents)
-        if is_concrete(he) and bool(jnp.any(he <= 0)):
+        if is_concrete(he) and bool(np.any(np.asarray(he) <= 0)):
             raise ValueError("Box.half_extents: expected three positive numbers")
         object.__setattr__(self, "half_extents", he)
         rotation = self.rotation

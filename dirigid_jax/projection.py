@@ -1,0 +1,325 @@
+"""Nearest feasible twist: ``argmin |x - x0|^2  s.t.  x in C`` -- the one solver boundary.
+
+Two backends behind :func:`project`:
+
+* ``"clarabel"``: Clarabel's direct API (an SOCP with one non-negative cone for the collision
+  half-spaces, one second-order cone for the velocity ball, one per stretching cone). A
+  :class:`ClarabelProjector` keeps a persistent solver per cone structure; while the constraints
+  stay the same (every projection of one controller call) it only updates ``q``. It runs on the host; inside ``jit`` it is reached through
+  :func:`jax.pure_callback` (:func:`project_clarabel_in_jit`) -- the documented jit boundary.
+* ``"jax"``: Dykstra's alternating projections onto the ball, the half-spaces and the cones, a
+  bounded number of sweeps, entirely in ``jit``. If it does not reach the tolerance it reports
+  so and falls back to Clarabel through the same callback (status ``FALLBACK``).
+
+Solver status is data (:class:`Status`, an ``int32`` in the result), never an exception. An empty
+feasible set gives ``INFEASIBLE`` and the safe command x = 0.
+"""
+
+from __future__ import annotations
+
+import enum
+import threading
+from typing import Any
+
+import clarabel
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse
+from jaxtyping import Array, Float, Int
+
+from dirigid_jax._math import safe_norm, safe_normalize
+from dirigid_jax._pytree import pytree_dataclass
+from dirigid_jax.constraints import ConstraintSet, max_violation
+
+# Feasibility tolerance of a projection (velocity units, m/s or rad/s). Clarabel is run at
+# 1e-14 gap/feasibility tolerances (an interior-point solution of a strongly convex QP is
+# accurate to about sqrt(tol) in x: 1e-10 left 1e-6 errors, 1e-14 leaves about 1e-8); Dykstra
+# stops when every constraint holds within this and a sweep moves x by less than 1e-11.
+FEASIBILITY_TOL = 1e-9
+DYKSTRA_SWEEPS = 500
+DYKSTRA_STEP_TOL = 1e-11
+
+
+class Status(enum.IntEnum):
+    SOLVED = 0  # projection found (or x0 already feasible)
+    INFEASIBLE = 1  # C is empty: the safe command x = 0 is returned
+    NOT_CONVERGED = 2  # iteration cap reached without the tolerance
+    FALLBACK = 3  # Dykstra did not converge; Clarabel solved it
+    SOLVER_ERROR = 4  # numerical failure: x = 0 returned
+
+
+@pytree_dataclass
+class ProjectionResult:
+    x: Float[Array, " n"]
+    status: Int[Array, ""]
+    iterations: Int[Array, ""]
+
+
+# ----------------------------------------------------------------------------------------------
+# Clarabel (host)
+# ----------------------------------------------------------------------------------------------
+
+
+def _problem(
+    x0: np.ndarray, radius: float, a: np.ndarray, b: np.ndarray, cone_g: np.ndarray,
+    cone_u: np.ndarray, cone_cos: float,
+) -> tuple[scipy.sparse.csc_matrix, np.ndarray, np.ndarray, list[Any], tuple[int, ...]]:
+    """Clarabel data (A with a fixed sparsity pattern, b, q, cones) and the structure key."""
+    n = x0.shape[0]
+    h = a.shape[0]
+    m = cone_g.shape[0]
+    rows = h + (n + 1) + 4 * m
+    dense = np.zeros((rows, n))
+    mask = np.zeros((rows, n), dtype=bool)
+    bb = np.zeros(rows)
+    dense[:h] = a
+    mask[:h] = True
+    bb[:h] = b
+    # Ball: s = [r; x] in SOC(n + 1)  <=>  A = [0; -I], b = [r; 0].
+    bb[h] = radius
+    dense[h + 1 : h + 1 + n] = -np.eye(n)
+    mask[h + 1 : h + 1 + n] = np.eye(n, dtype=bool)
+    # Cones: s = [u . v_g; s_s v_g] in SOC(4)  <=>  s_s |v_g| <= u . v_g.
+    for k in range(m):
+        r0 = h + n + 1 + 4 * k
+        cols = 6 * int(cone_g[k]) + np.arange(3)
+        dense[r0, cols] = -cone_u[k]
+        mask[r0, cols] = True
+        dense[r0 + 1 + np.arange(3), cols] = -cone_cos
+        mask[r0 + 1 + np.arange(3), cols] = True
+    # CSC with the structural pattern kept (explicit zeros too), so later updates fit.
+    col_idx, row_idx = np.nonzero(mask.T)
+    data = dense[row_idx, col_idx]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(col_idx, minlength=n))])
+    amat = scipy.sparse.csc_matrix((data, row_idx, indptr), shape=(rows, n))
+    cones: list[Any] = []
+    if h:
+        cones.append(clarabel.NonnegativeConeT(h))
+    cones.append(clarabel.SecondOrderConeT(n + 1))
+    cones.extend(clarabel.SecondOrderConeT(4) for _ in range(m))
+    key = (n, h, *map(int, cone_g))
+    return amat, bb, -x0, cones, key
+
+
+class ClarabelProjector:
+    """Persistent Clarabel solvers, one per cone structure, updated in place between calls."""
+
+    def __init__(self, tol: float = 1e-14, max_iter: int = 100) -> None:
+        self._solvers: dict[tuple[int, ...], tuple[Any, np.ndarray, np.ndarray]] = {}
+        self._lock = threading.Lock()
+        self._settings = clarabel.DefaultSettings()
+        self._settings.verbose = False
+        self._settings.presolve_enable = False
+        self._settings.input_sparse_dropzeros = False
+        self._settings.tol_gap_abs = tol
+        self._settings.tol_gap_rel = tol
+        self._settings.tol_feas = tol
+        self._settings.max_iter = max_iter
+        # Measured on random projections: with the default regularisation (1e-8) and
+        # kt-ratio tolerance the solution was up to 5e-6 off the exact projection (Dykstra fixed
+        # points); these settings bring the worst case to about 5e-7.
+        self._settings.tol_ktratio = 1e-12
+        self._settings.static_regularization_constant = 1e-12
+        self._settings.iterative_refinement_reltol = 1e-15
+        self._settings.iterative_refinement_abstol = 1e-15
+        self.solves = 0
+
+    def solve(
+        self, x0: Any, radius: Any, a: Any, b: Any, cone_g: Any, cone_u: Any, cone_cos: float,
+        cone_active: bool,
+    ) -> tuple[np.ndarray, int, int]:
+        x0 = np.asarray(x0, dtype=float)
+        n = x0.shape[0]
+        a = np.asarray(a, dtype=float).reshape(-1, n)
+        b = np.asarray(b, dtype=float).reshape(-1)
+        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            return np.zeros(n), int(Status.SOLVER_ERROR), 0
+        if cone_active:
+            cg = np.asarray(cone_g, dtype=int).reshape(-1)
+            cu = np.asarray(cone_u, dtype=float).reshape(-1, 3)
+        else:
+            cg = np.zeros(0, dtype=int)
+            cu = np.zeros((0, 3))
+        # A half-space that excludes the whole ball: C is empty (cheap exact test).
+        if a.shape[0] and np.any(b < -np.linalg.norm(a, axis=1) * float(radius)):
+            return np.zeros(n), int(Status.INFEASIBLE), 0
+        amat, bb, q, cones, key = _problem(x0, float(radius), a, b, cg, cu, float(cone_cos))
+        with self._lock:
+            cached = self._solvers.get(key)
+            if cached is not None and np.array_equal(cached[1], amat.data) and np.array_equal(cached[2], bb):
+                # Same constraints (the usual case inside one controller call): only q changes.
+                solver = cached[0]
+                solver.update(q=q)
+            else:
+                # New constraints: a fresh solver. Updating A and b in place (Clarabel 0.11)
+                # converged to solutions 1e-6 off the true projection, updating q alone did not.
+                p = scipy.sparse.identity(n, format="csc")
+                solver = clarabel.DefaultSolver(p, q, amat, bb, cones, self._settings)
+                self._solvers[key] = (solver, amat.data.copy(), bb.copy())
+            sol = solver.solve()
+            self.solves += 1
+        status = str(sol.status)
+        x = np.asarray(sol.x, dtype=float)
+        if status in ("Solved", "AlmostSolved"):
+            return x, int(Status.SOLVED), int(sol.iterations)
+        if "Infeasible" in status and "Dual" not in status:
+            return np.zeros(n), int(Status.INFEASIBLE), int(sol.iterations)
+        if status in ("MaxIterations", "MaxTime"):
+            return np.zeros(n), int(Status.NOT_CONVERGED), int(sol.iterations)
+        return np.zeros(n), int(Status.SOLVER_ERROR), int(sol.iterations)
+
+
+DEFAULT_PROJECTOR = ClarabelProjector()
+
+
+def project_clarabel_host(
+    x0: Any, c: ConstraintSet, projector: ClarabelProjector | None = None
+) -> ProjectionResult:
+    """Clarabel projection from the host (NumPy in, NumPy out wrapped as a result)."""
+    proj = projector or DEFAULT_PROJECTOR
+    x, status, it = proj.solve(
+        x0, c.radius, c.halfspace_normal, c.halfspace_offset, c.cone_gripper, c.cone_axis,
+        c.cone_cos, bool(c.cone_active),
+    )
+    return ProjectionResult(jnp.asarray(x), jnp.asarray(status, jnp.int32), jnp.asarray(it, jnp.int32))
+
+
+def project_clarabel_in_jit(
+    x0: Float[Array, " n"], c: ConstraintSet, projector: ClarabelProjector | None = None
+) -> ProjectionResult:
+    """The jit boundary: Clarabel reached through ``jax.pure_callback`` from traced code."""
+    proj = projector or DEFAULT_PROJECTOR
+    cos = c.cone_cos
+
+    def host(x0, radius, a, b, cg, cu, active):  # type: ignore[no-untyped-def]
+        x, status, it = proj.solve(x0, radius, a, b, cg, cu, cos, bool(active))
+        return x.astype(np.asarray(x0).dtype), np.int32(status), np.int32(it)
+
+    shapes = (
+        jax.ShapeDtypeStruct(x0.shape, x0.dtype),
+        jax.ShapeDtypeStruct((), jnp.int32),
+        jax.ShapeDtypeStruct((), jnp.int32),
+    )
+    x, status, it = jax.pure_callback(
+        host, shapes, x0, c.radius, c.halfspace_normal, c.halfspace_offset, c.cone_gripper,
+        c.cone_axis, c.cone_active, vmap_method="sequential",
+    )
+    return ProjectionResult(x, status, it)
+
+
+# ----------------------------------------------------------------------------------------------
+# Dykstra (in jit)
+# ----------------------------------------------------------------------------------------------
+
+
+def _proj_ball(x: Array, radius: Array) -> Array:
+    n = safe_norm(x)
+    return jnp.where(n > radius, x * (radius / jnp.where(n > 0, n, 1.0)), x)
+
+
+def _proj_halfspace(x: Array, a: Array, b: Array) -> Array:
+    aa = jnp.dot(a, a)
+    excess = jnp.dot(a, x) - b
+    return jnp.where((excess > 0) & (aa > 0), x - excess / jnp.where(aa > 0, aa, 1.0) * a, x)
+
+
+def _proj_cone(v: Array, u: Array, cos: float) -> Array:
+    """Projection of v (3,) onto {s |v| <= u . v} (u unit, s = cos of the half-angle)."""
+    sin = float(np.sqrt(1.0 - cos * cos))
+    along = jnp.dot(u, v)
+    w = v - along * u
+    rho = safe_norm(w)
+    inside = cos * safe_norm(v) <= along
+    e = cos * u + sin * safe_normalize(w)
+    e = jnp.where(rho > 0, e, cos * u)  # on the axis: any generator gives the same answer
+    out = jnp.maximum(along * cos + rho * sin, 0.0) * e
+    return jnp.where(inside, v, out)
+
+
+def project_dykstra(
+    x0: Float[Array, " n"], c: ConstraintSet, sweeps: int = DYKSTRA_SWEEPS,
+    tol: float = FEASIBILITY_TOL,
+) -> ProjectionResult:
+    """Dykstra's alternating projections (exact nearest point in the limit), bounded sweeps."""
+    num_h = c.halfspace_normal.shape[0]
+    num_m = c.cone_gripper.shape[0]
+    num_sets = 1 + num_h + num_m
+    n = x0.shape[0]
+
+    def one_set(k: int, x: Array) -> Array:
+        if k == 0:
+            return _proj_ball(x, c.radius)
+        if k <= num_h:
+            return _proj_halfspace(x, c.halfspace_normal[k - 1], c.halfspace_offset[k - 1])
+        m = k - 1 - num_h
+        g = c.cone_gripper[m]
+        v = jax.lax.dynamic_slice(x, (6 * g,), (3,))
+        pv = _proj_cone(v, c.cone_axis[m], c.cone_cos)
+        return jnp.where(c.cone_active, jax.lax.dynamic_update_slice(x, pv, (6 * g,)), x)
+
+    def sweep(state):  # type: ignore[no-untyped-def]
+        x, incr, it, _ = state
+        x_start = x
+        new_incr = []
+        for k in range(num_sets):
+            y = one_set(k, x + incr[k])
+            new_incr.append(x + incr[k] - y)
+            x = y
+        new = jnp.stack(new_incr)
+        # Dykstra's fixed points are exact projections: stop only when x *and* the increments
+        # have stopped moving (a small step in x alone can hide slow progress).
+        step = safe_norm(x - x_start) + jnp.sum(safe_norm(new - incr))
+        return x, new, it + 1, step
+
+    def cond(state):  # type: ignore[no-untyped-def]
+        x, _, it, step = state
+        done = (max_violation(x, c) <= tol) & (step <= DYKSTRA_STEP_TOL)
+        return (it < sweeps) & ~done
+
+    init = (x0, jnp.zeros((num_sets, n), x0.dtype), jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, x0.dtype))
+    x, _, it, step = jax.lax.while_loop(cond, sweep, init)
+    ok = (max_violation(x, c) <= tol) & (step <= DYKSTRA_STEP_TOL)
+    # Exact emptiness test for the common case: a half-space that excludes the whole ball.
+    norms = safe_norm(c.halfspace_normal)
+    empty = jnp.any(c.halfspace_offset < -norms * c.radius) if num_h else jnp.asarray(False)
+    status = jnp.where(empty, Status.INFEASIBLE, jnp.where(ok, Status.SOLVED, Status.NOT_CONVERGED))
+    x = jnp.where(empty, jnp.zeros_like(x), x)
+    return ProjectionResult(x, status.astype(jnp.int32), it)
+
+
+def project_in_jit(
+    x0: Float[Array, " n"], c: ConstraintSet, backend: str = "jax",
+    projector: ClarabelProjector | None = None,
+) -> ProjectionResult:
+    """Projection usable inside jit: ``"jax"`` (Dykstra, Clarabel fallback) or ``"clarabel"``."""
+    if backend == "clarabel":
+        return project_clarabel_in_jit(x0, c, projector)
+    if backend != "jax":
+        raise ValueError(f"backend: expected 'jax' or 'clarabel', got {backend!r}")
+    res = project_dykstra(x0, c)
+
+    def fallback(_: Any) -> ProjectionResult:
+        r = project_clarabel_in_jit(x0, c, projector)
+        st = jnp.where(r.status == Status.SOLVED, Status.FALLBACK, r.status).astype(jnp.int32)
+        return ProjectionResult(r.x, st, res.iterations + r.iterations)
+
+    return jax.lax.cond(res.status == Status.NOT_CONVERGED, fallback, lambda _: res, None)
+
+
+def project(
+    x0: Any, constraints: ConstraintSet, backend: str = "clarabel",
+    projector: ClarabelProjector | None = None,
+) -> ProjectionResult:
+    """Nearest point of C to ``x0`` (6G,). Public entry point; see the module docstring."""
+    x = jnp.asarray(x0)
+    if x.shape != (constraints.dim,):
+        raise ValueError(f"x0: expected shape ({constraints.dim},), got {x.shape}")
+    if not bool(jnp.all(jnp.isfinite(x))):
+        raise ValueError("x0: expected finite values, found NaN or inf")
+    if backend == "clarabel":
+        return project_clarabel_host(x, constraints, projector)
+    return _project_jax_jit(x, constraints)
+
+
+_project_jax_jit = jax.jit(lambda x, c: project_in_jit(x, c, "jax"))

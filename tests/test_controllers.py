@@ -1,0 +1,332 @@
+"""Constraints, both projection backends (vs cvxpy + Clarabel), the new and benchmark controllers."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import dirigid_jax as dj
+from dirigid_jax import controllers as ctl
+from dirigid_jax import obstacles as ob
+from dirigid_jax.constraints import ConstraintSet, ConstraintSettings, max_violation
+from dirigid_jax.projection import ClarabelProjector, Status, project
+from tests import reference as ref
+
+# Every returned command must lie in C within this (velocity units); the projections are solved
+# to 1e-9 (Dykstra) and 1e-10 (Clarabel), so this leaves two orders of margin.
+COMMAND_TOL = 1e-7
+# Agreement of the two backends with each other (Dykstra stops only at exact fixed points;
+# Clarabel's interior point is within ~5e-7 of them, measured).
+BACKEND_TOL = 1e-6
+# The cvxpy + Clarabel oracle (its own canonicalisation, solved to 1e-14) was measured up to
+# 3e-6 away from exact Dykstra fixed points on these problems: it cannot certify better than this.
+REFERENCE_TOL = 1e-5
+
+P = 15
+REST_POS = dj.rope_rest_positions(P, 0.02)
+REST = dj.euclidean_rest_distances(REST_POS)
+GRASP = dj.grasp_from_indices(P, [[0], [P - 1]])
+OBJ = dj.DeformableObject.create(REST, GRASP)
+PAIRS = dj.stretching_pairs(REST_POS, REST, GRASP)
+OBSTACLES = (ob.Plane([0, 0, -0.03], [0, 0, 1]), ob.Sphere([0.14, 0.0, 0.06], 0.03))
+SETTINGS = ConstraintSettings(dt=0.01, dq_max=0.002, l_c=0.023, gamma_s=1.1, s_s=0.4)
+CONTROLLERS = {
+    b: ctl.NewController(OBJ, PAIRS, obstacles=OBSTACLES, settings=SETTINGS, backend=b)
+    for b in ("jax", "clarabel")
+}
+
+
+def _state(rng, stretch, lift):
+    """Rope points scaled by ``stretch`` along x, wiggled; gripper heights set by ``lift``."""
+    pts = REST_POS * np.array([stretch, 1.0, 1.0]) + 0.003 * rng.standard_normal(REST_POS.shape)
+    pos = pts[[0, -1]].copy()
+    pos[:, 2] += lift
+    rot = np.stack([np.eye(3)] * 2)
+    return dj.ObjectState.create(pts, pos, rot)
+
+
+def _desired(rng):
+    d = 0.2 * rng.standard_normal((P, 3))
+    d[:, 0] += np.linspace(-0.3, 0.3, P)  # pull the ends apart: fights the stretching cones
+    return d
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    stretch=st.sampled_from([0.9, 1.0, 1.2, 1.3]),
+    lift=st.sampled_from([-0.006, 0.0, 0.01, 0.3]),
+)
+def test_commands_lie_in_feasible_set(seed, stretch, lift):
+    rng = np.random.default_rng(seed)
+    state = _state(rng, stretch, lift)
+    desired = _desired(rng)
+    c = CONTROLLERS["jax"].constraints(state)
+    assert bool(c.cone_active) == (float(dj.stretch_ratio(state.points, REST)) > 1.1)
+    for backend in ("jax", "clarabel") if seed % 4 == 0 else ("jax",):
+        q, info = CONTROLLERS[backend](state, desired)
+        x = jnp.ravel(q)
+        if int(info.status) == Status.INFEASIBLE:
+            assert float(jnp.abs(x).max()) == 0.0
+            continue
+        assert int(info.status) in (Status.SOLVED, Status.FALLBACK)
+        assert float(max_violation(x, c)) <= COMMAND_TOL
+        if float(max_violation(jnp.zeros(12), c)) <= 0.0:  # e(0) is a bound only if 0 is in C
+            assert float(info.objective_end) <= float(info.objective_start) + 1e-15
+
+
+def _random_set(rng, n_grippers=2, cones=True, offset=0.05):
+    n = 6 * n_grippers
+    normals = rng.standard_normal((n_grippers, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    a = np.zeros((n_grippers, n))
+    for g in range(n_grippers):
+        a[g, 6 * g : 6 * g + 3] = -normals[g]
+    # Negative offsets (a gripper that must move away) only without cones: with cones they can
+    # empty C, which test_infeasible_set_gives_status_and_zero_motion covers.
+    b = rng.uniform(0.0 if cones else -offset, 0.2, n_grippers)
+    u = rng.standard_normal((2, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return ConstraintSet(
+        radius=jnp.asarray(0.2), halfspace_normal=jnp.asarray(a), halfspace_offset=jnp.asarray(b),
+        cone_gripper=jnp.asarray([0, 1]), cone_axis=jnp.asarray(u), cone_active=jnp.asarray(cones),
+        cone_cos=0.4, num_grippers=n_grippers,
+    )
+
+
+def _cvxpy_projection(x0, c: ConstraintSet):
+    """Reference: cvxpy + Clarabel with explicit second-order cones, solved to 1e-14."""
+    n = x0.shape[0]
+    x = cp.Variable(n)
+    cons = [cp.SOC(cp.Constant(float(c.radius)), x)]
+    a = np.asarray(c.halfspace_normal)
+    b = np.asarray(c.halfspace_offset)
+    cons += [a[h] @ x <= b[h] for h in range(a.shape[0])]
+    if bool(c.cone_active):
+        for m, g in enumerate(np.asarray(c.cone_gripper)):
+            v = x[6 * g : 6 * g + 3]
+            cons.append(cp.SOC(np.asarray(c.cone_axis)[m] @ v, c.cone_cos * v))
+    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(x - x0)), cons)
+    prob.solve(
+        solver=cp.CLARABEL, tol_gap_abs=1e-14, tol_gap_rel=1e-14, tol_feas=1e-14,
+        tol_ktratio=1e-12, static_regularization_constant=1e-12,
+        iterative_refinement_reltol=1e-15, iterative_refinement_abstol=1e-15,
+    )
+    return prob.status, (None if x.value is None else x.value), cons
+
+
+def _multiplier(con):
+    d = con.dual_value
+    return float(np.ravel(d[0] if isinstance(d, list) else d)[0])
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_projection_backends_match_cvxpy_and_kkt(seed):
+    rng = np.random.default_rng(seed)
+    c = _random_set(rng, cones=seed % 3 != 0)
+    x0 = rng.standard_normal(12) * rng.choice([0.05, 0.3, 1.0])
+    status, x_ref, cons = _cvxpy_projection(x0, c)
+    # "optimal_inaccurate" is cvxpy's name for Clarabel's AlmostSolved at these tight tolerances.
+    assert status in ("optimal", "optimal_inaccurate")
+    results = {b: project(x0, c, backend=b) for b in ("clarabel", "jax")}
+    np.testing.assert_allclose(results["jax"].x, results["clarabel"].x, atol=BACKEND_TOL)
+    for res in results.values():
+        assert int(res.status) in (Status.SOLVED, Status.FALLBACK)
+        x = np.asarray(res.x)
+        np.testing.assert_allclose(x, x_ref, atol=REFERENCE_TOL)
+        assert float(max_violation(jnp.asarray(x), c)) <= 1e-8
+        # KKT with the reference multipliers: stationarity and complementary slackness.
+        lam = [_multiplier(k) for k in cons]
+        grad = x - x0
+        grad = grad + lam[0] * x / max(np.linalg.norm(x), 1e-300)
+        comp = [lam[0] * (np.linalg.norm(x) - float(c.radius))]
+        a, b = np.asarray(c.halfspace_normal), np.asarray(c.halfspace_offset)
+        for h in range(a.shape[0]):
+            grad = grad + lam[1 + h] * a[h]
+            comp.append(lam[1 + h] * (a[h] @ x - b[h]))
+        at_apex = False
+        if bool(c.cone_active):
+            for m, g in enumerate(np.asarray(c.cone_gripper)):
+                v = x[6 * g : 6 * g + 3]
+                u = np.asarray(c.cone_axis)[m]
+                nv = np.linalg.norm(v)
+                comp.append(lam[1 + a.shape[0] + m] * (c.cone_cos * nv - u @ v))
+                if nv > 1e-7:
+                    gv = np.zeros(12)
+                    gv[6 * g : 6 * g + 3] = c.cone_cos * v / nv - u
+                    grad = grad + lam[1 + a.shape[0] + m] * gv
+                elif lam[1 + a.shape[0] + m] > 1e-9:
+                    at_apex = True  # non-smooth point: checked by the variational inequality
+        assert min(lam) >= -1e-7
+        assert np.abs(comp).max() < 1e-6
+        if not at_apex:
+            assert np.abs(grad).max() < 1e-5
+        # Optimality without multipliers: (x0 - x) . (y - x) <= 0 for feasible y.
+        ys = rng.standard_normal((400, 12)) * 0.1
+        for y in ys:
+            if float(max_violation(jnp.asarray(y), c)) <= 0.0:
+                assert (x0 - x) @ (y - x) <= 1e-7
+
+
+def test_infeasible_set_gives_status_and_zero_motion():
+    rng = np.random.default_rng(0)
+    c = _random_set(rng, cones=False)
+    # A half-space that excludes the whole velocity ball (gripper already deep inside l_c).
+    c = ConstraintSet(
+        radius=c.radius, halfspace_normal=c.halfspace_normal,
+        halfspace_offset=jnp.asarray([-0.5, 0.1]), cone_gripper=c.cone_gripper,
+        cone_axis=c.cone_axis, cone_active=c.cone_active, cone_cos=c.cone_cos, num_grippers=2,
+    )
+    for backend in ("clarabel", "jax"):
+        res = project(np.ones(12), c, backend=backend)
+        assert int(res.status) == Status.INFEASIBLE
+        np.testing.assert_array_equal(np.asarray(res.x), 0.0)
+    # Two half-spaces on one gripper that contradict within the ball: only Clarabel can tell.
+    a = np.zeros((2, 12))
+    a[0, 0], a[1, 0] = 1.0, -1.0
+    c2 = ConstraintSet(
+        radius=jnp.asarray(0.2), halfspace_normal=jnp.asarray(a), halfspace_offset=jnp.asarray([-0.1, -0.05]),
+        cone_gripper=c.cone_gripper, cone_axis=c.cone_axis, cone_active=jnp.asarray(False),
+        cone_cos=0.4, num_grippers=2,
+    )
+    for backend in ("clarabel", "jax"):
+        res = project(np.ones(12), c2, backend=backend)
+        assert int(res.status) == Status.INFEASIBLE
+        np.testing.assert_array_equal(np.asarray(res.x), 0.0)
+
+
+def test_controller_in_collision_returns_infeasible_and_zero():
+    state = _state(np.random.default_rng(0), 1.0, 0.0)
+    # Move the first gripper into the sphere: l - l_c < -dq_max, the ball is excluded.
+    pos = state.gripper_pos.at[0].set(jnp.array([0.14, 0.0, 0.06]))
+    bad = dj.ObjectState(state.points, pos, state.gripper_rot)
+    for backend in ("jax", "clarabel"):
+        q, info = CONTROLLERS[backend](bad, _desired(np.random.default_rng(1)))
+        assert int(info.status) == Status.INFEASIBLE
+        np.testing.assert_array_equal(np.asarray(q), 0.0)
+
+
+def test_autodiff_gradient_equals_central_differences():
+    rng = np.random.default_rng(3)
+    state = _state(rng, 1.05, 0.01)
+    desired = jnp.asarray(_desired(rng))
+    w = jnp.asarray(rng.uniform(0.5, 2.0, P))
+
+    def f(x):
+        return ctl._objective(dj.DirectionalRigidity(), OBJ, state, OBSTACLES, 0.01, desired, w, x)
+
+    x = jnp.asarray(0.05 * rng.standard_normal(12))
+    g = np.asarray(jax.grad(f)(x))
+    h = 1e-6
+    fd = np.array([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(12)])
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
+    # The controller's numerical variant uses the same central differences.
+    # Same formula, evaluated in jit vs eagerly: they differ by the FD round-off eps*|f|/h ~ 2e-10.
+    np.testing.assert_allclose(np.asarray(ctl._central_gradient(f, x, h)), fd, rtol=0, atol=1e-9)
+
+
+def test_cones_when_stretched_and_none_when_slack():
+    rng = np.random.default_rng(5)
+    desired = np.zeros((P, 3))
+    desired[:, 0] = np.linspace(-0.3, 0.3, P)  # pull the ends apart
+    taut = _state(rng, 1.25, 0.3)
+    q, info = CONTROLLERS["jax"](taut, desired)
+    assert bool(info.stretching_active)
+    u = np.asarray(dj.stretching_avoidance_vectors(taut.points, PAIRS))
+    for m, g in enumerate(np.asarray(PAIRS.gripper)):
+        v = np.asarray(q[g, :3])
+        assert 0.4 * np.linalg.norm(v) <= u[m] @ v + COMMAND_TOL
+    pts = REST_POS * np.array([0.9, 1.0, 1.0])  # compressed: gamma = 1 for every pair
+    pos = pts[[0, -1]] + np.array([0.0, 0.0, 0.3])
+    slack = dj.ObjectState.create(pts, pos, np.stack([np.eye(3)] * 2))
+    q2, info2 = CONTROLLERS["jax"](slack, desired)
+    assert not bool(info2.stretching_active)
+    # Without cones the grippers follow the pull outward, which the cones would forbid.
+    u2 = np.asarray(dj.stretching_avoidance_vectors(slack.points, PAIRS))
+    v0 = np.asarray(q2[0, :3])
+    assert u2[0] @ v0 < 0.4 * np.linalg.norm(v0)
+
+
+def test_warm_start_and_numerical_variant_agree():
+    rng = np.random.default_rng(7)
+    state = _state(rng, 1.0, 0.2)
+    desired = _desired(rng)
+    q, info = CONTROLLERS["jax"](state, desired)
+    q2, info2 = CONTROLLERS["jax"](state, desired, warm_start=q)
+    assert float(info2.objective_end) <= float(info.objective_end) + 1e-12
+    num = ctl.NewController(OBJ, PAIRS, obstacles=OBSTACLES, settings=SETTINGS,
+                            optimizer=ctl.OptimizerSettings(gradient="central"))
+    q3, info3 = num(state, desired)
+    assert int(info3.model_evals) >= 24 * int(info3.iterations)
+    assert abs(float(info3.objective_end) - float(info.objective_end)) < 1e-3 * float(info.objective_start)
+
+
+def test_benchmark_controller_equals_damped_least_squares():
+    rng = np.random.default_rng(11)
+    pts = REST_POS * np.array([0.9, 1.0, 1.0])
+    pts[:, 1] += 0.02 * np.sin(np.linspace(0, np.pi, P))  # slack, smooth: no edge stretched
+    state = dj.ObjectState.create(pts, pts[[0, -1]] + 0.3 * np.eye(3)[2], np.stack([np.eye(3)] * 2))
+    desired = 0.001 * rng.standard_normal((P, 3))
+    w = rng.uniform(0.5, 2.0, P)
+    bench = ctl.BenchmarkController(OBJ, dj.rope_edges(P), REST_POS, settings=ctl.BenchmarkSettings(damping=1e-3))
+    q, info = bench(state, desired, w)
+    assert int(info.stretched_edges) == 0 and not bool(np.any(info.clamped))
+    jac = ref.diminishing_jacobian(
+        np.asarray(state.points), REST, GRASP, np.asarray(state.gripper_pos),
+        np.asarray(state.gripper_rot), 10.0, 10.0,
+    )
+    wm = np.diag(np.repeat(w, 3))
+    want = np.linalg.solve(jac.T @ wm @ jac + 1e-3 * np.eye(12), jac.T @ wm @ desired.ravel())
+    np.testing.assert_allclose(np.asarray(q).ravel(), want, rtol=1e-9, atol=1e-12)
+
+
+def test_benchmark_stretching_correction_and_obstacle_blend():
+    rng = np.random.default_rng(12)
+    state = _state(rng, 1.3, -0.025)  # stretched, grippers ~5 mm above the table plane
+    bench = ctl.BenchmarkController(OBJ, dj.rope_edges(P), REST_POS, obstacles=OBSTACLES)
+    q, info = bench(state, np.zeros((P, 3)))
+    assert int(info.stretched_edges) > 0
+    assert float(np.max(info.severity)) > 0.5
+    assert np.all(np.linalg.norm(np.asarray(q), axis=1) <= 0.2 + 1e-12)
+    # The gripper nearest the table is pushed up, away from it.
+    g = int(np.argmax(np.asarray(info.severity)))
+    assert float(q[g, 2]) > 0
+
+
+def test_bad_input():
+    state = _state(np.random.default_rng(0), 1.0, 0.1)
+    c = CONTROLLERS["jax"]
+    with pytest.raises(ValueError, match="desired_velocity"):
+        c(state, np.zeros((P, 2)))
+    with pytest.raises(ValueError, match="desired_velocity: expected finite"):
+        c(state, np.full((P, 3), np.nan))
+    with pytest.raises(ValueError, match="weights"):
+        c(state, np.zeros((P, 3)), weights=-np.ones(P))
+    with pytest.raises(ValueError, match="warm_start"):
+        c(state, np.zeros((P, 3)), warm_start=np.zeros(5))
+    with pytest.raises(ValueError, match="dt"):
+        ConstraintSettings(dt=-0.01)
+    with pytest.raises(ValueError, match="dq_max"):
+        ConstraintSettings(dq_max=-1.0)
+    with pytest.raises(ValueError, match="dq_max"):
+        ctl.BenchmarkSettings(dq_max=0.0)
+    with pytest.raises(ValueError, match="backend"):
+        ctl.NewController(OBJ, PAIRS, backend="gurobi")
+    with pytest.raises(ValueError, match="x0"):
+        project(np.zeros(5), CONTROLLERS["jax"].constraints(state))
+    with pytest.raises(ValueError, match="x0: expected finite"):
+        project(np.full(12, np.nan), CONTROLLERS["jax"].constraints(state))
+
+
+def test_persistent_clarabel_solver_is_reused():
+    proj = ClarabelProjector()
+    rng = np.random.default_rng(0)
+    c = _random_set(rng)
+    for _ in range(3):
+        project(rng.standard_normal(12), c, backend="clarabel", projector=proj)
+    assert proj.solves == 3 and len(proj._solvers) == 1
