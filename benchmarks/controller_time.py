@@ -1,0 +1,143 @@
+"""Controller time per call: new controller (both projection backends), the paper's
+numerical-gradient variant, and the Berenson 2013 benchmark, side by side in one run.
+
+    python benchmarks/controller_time.py --out FILE.json [--quick]
+
+Synthetic states after the paper's scenes: rope 29 and 39 (both ends held), cloth 20x20 and
+30x50 (two corners held), each with stretching inactive (slack) and active (stretched 15 %
+beyond gamma_s), a table plane as obstacle, and a Dijkstra-like desired motion (every point
+pulled toward a goal offset). Medians over repeated calls, blocked on the output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _timing  # noqa: E402
+
+import dirigid_jax as dj  # noqa: E402
+from dirigid_jax import controllers as ctl  # noqa: E402
+from dirigid_jax import obstacles as ob  # noqa: E402
+from dirigid_jax.constraints import ConstraintSettings  # noqa: E402
+
+PAPER_TABLE_I_S = {
+    "rope-wrapping-cylinder": {"benchmark": 0.0055, "new": 0.0342},
+    "rope-matching-zig-path": {"benchmark": 0.0054, "new": 0.0834},
+    "cloth-passing-single-pole": {"benchmark": 0.0153, "new": 0.2363},
+    "cloth-covering-two-cylinders": {"benchmark": 0.0037, "new": 0.1008},
+}
+
+
+def make_scene(kind: str, size, gamma_s: float):
+    if kind == "rope":
+        n = size
+        rest_pos = dj.rope_rest_positions(n, 0.02)
+        grasp = dj.grasp_from_indices(n, [[0], [n - 1]])
+        edges = dj.rope_edges(n)
+    else:
+        nx, ny = size
+        spacing = 0.4 / 19 if (nx, ny) == (20, 20) else 0.3 / 29
+        rest_pos = dj.cloth_rest_positions(nx, ny, spacing * (nx - 1), spacing * (ny - 1))
+        corners = rest_pos[[0, (nx - 1) * ny]]
+        grasp = dj.grasp_from_radius(rest_pos, corners, 1.2 * spacing)
+        edges = dj.cloth_edges(nx, ny)
+    rest = dj.euclidean_rest_distances(rest_pos)
+    obj = dj.DeformableObject.create(rest, grasp)
+    pairs = dj.stretching_pairs(rest_pos, rest, grasp)
+    return rest_pos, obj, pairs, edges
+
+
+def state_for(rest_pos, grasp, stretched: bool, gamma_s: float):
+    rng = np.random.default_rng(0)
+    scale = gamma_s * 1.15 if stretched else 0.9
+    pts = rest_pos * np.array([scale, 1.0, 1.0]) + np.array([0.0, 0.0, 0.3])
+    if not stretched:
+        pts[:, 2] += 0.03 * np.sin(np.linspace(0, np.pi, len(pts)))
+    pts = pts + 1e-4 * rng.standard_normal(pts.shape)
+    held = np.asarray(grasp)
+    pos = np.stack([pts[h].mean(axis=0) for h in held])
+    return dj.ObjectState.create(pts, pos, np.stack([np.eye(3)] * len(held)))
+
+
+def desired_for(state, goal_offset=(0.0, 0.3, -0.1)):
+    pts = np.asarray(state.points)
+    goal = pts + np.asarray(goal_offset)
+    # A coverage-like field: each point is pulled toward its goal, spreading the ends apart.
+    d = (goal - pts) / 0.01 * 0.01
+    d[:, 0] += np.linspace(-0.2, 0.2, len(pts))
+    return d
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    reps = 5 if args.quick else 21
+    obstacles = (ob.Plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0]),)
+    cases = []
+    specs = [("rope", 29, 1.10), ("rope", 39, 1.15), ("cloth", (20, 20), 1.25), ("cloth", (30, 50), 1.1667)]
+    for kind, size, gamma_s in specs:
+        rest_pos, obj, pairs, edges = make_scene(kind, size, gamma_s)
+        settings = ConstraintSettings(gamma_s=gamma_s)
+        controllers = {
+            ("new", "jax"): ctl.NewController(obj, pairs, obstacles=obstacles, settings=settings, backend="jax"),
+            ("new", "clarabel"): ctl.NewController(obj, pairs, obstacles=obstacles, settings=settings, backend="clarabel"),
+            ("numerical", "jax"): ctl.NewController(
+                obj, pairs, obstacles=obstacles, settings=settings, backend="jax",
+                optimizer=ctl.OptimizerSettings(gradient="central"),
+            ),
+            ("benchmark", None): ctl.BenchmarkController(
+                obj, edges, rest_pos, dj.DiminishingRigidity(14.0, 14.0) if kind == "cloth" else None,
+                obstacles=obstacles, settings=ctl.BenchmarkSettings(gamma_s=gamma_s),
+            ),
+        }
+        for stretched in (False, True):
+            state = state_for(rest_pos, obj.grasp, stretched, gamma_s)
+            desired = desired_for(state)
+            row_ms = {}
+            for (name, backend), c in controllers.items():
+                if name == "numerical" and args.quick and kind == "cloth" and size == (30, 50):
+                    continue
+                q, info = c(state, desired)
+                jax.block_until_ready(q)
+                ms = _timing.median_seconds(lambda c=c: c(state, desired)[0], reps, warmup=1) * 1e3
+                evals = (
+                    int(info.model_evals) + int(info.gradient_evals) if name != "benchmark" else 1
+                )
+                row = {
+                    "object": kind, "points": int(obj.num_points), "controller": name,
+                    "backend": backend, "stretch_active": bool(getattr(info, "stretching_active", stretched)),
+                    "ms_per_call": ms, "model_evals_per_call": evals,
+                }
+                if name != "benchmark":
+                    row.update(
+                        iterations=int(info.iterations), status=int(info.status),
+                        objective_start=float(info.objective_start), objective_end=float(info.objective_end),
+                        projections=int(info.projections),
+                    )
+                cases.append(row)
+                row_ms[(name, backend)] = ms
+                print(f"{kind:5s} P={obj.num_points:5d} stretch={stretched!s:5s} {name:9s} {backend!s:8s} "
+                      f"{ms:9.3f} ms  evals {evals}")
+            if ("numerical", "jax") in row_ms:
+                ratio = row_ms[("numerical", "jax")] / row_ms[("new", "jax")]
+                cases.append({"object": kind, "points": int(obj.num_points), "stretch_active": stretched,
+                              "numerical_over_new_jax": ratio})
+                print(f"      numerical / new(jax) = {ratio:.1f}x")
+    _timing.write_json(args.out, {
+        "benchmark": "controller_time", "machine": _timing.machine(), "cases": cases,
+        "paper_table_i_s": PAPER_TABLE_I_S,
+    })
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
