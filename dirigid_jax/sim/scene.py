@@ -50,6 +50,22 @@ class ObjectSpec:
     friction: float = 0.8
     radius: float = 0.01  # collision radius of rope nodes / cloth vertices (m)
     damping: float = 0.002  # edge damping
+    # Linear drag on every vertex, per unit mass (1/s), standing in for air resistance: without
+    # it a hanging cloth swings like an undamped pendulum (free-edge speeds of 6-7 m/s measured).
+    drag: float = 3.0
+    # Start a cloth hanging from its y = origin[1] edge (an isometric fold of the flat rest
+    # shape) instead of flat, so the settle phase does not begin with a free fall.
+    hang: bool = False
+
+    def initial_positions(self) -> np.ndarray:
+        rest = self.rest_positions()
+        if not self.hang:
+            return rest
+        y0, z0 = self.origin[1], self.origin[2]
+        out = rest.copy()
+        out[:, 1] = y0
+        out[:, 2] = z0 - (rest[:, 1] - y0)
+        return out
 
     def rest_positions(self) -> np.ndarray:
         if self.kind == "rope":
@@ -131,6 +147,7 @@ class Scene:
         self.substeps = round(CONTROL_DT / PHYSICS_DT)
         self.obstacles = tuple(as_primitives(obstacles))
         self.rest_positions = obj.rest_positions()
+        self.initial_positions = obj.initial_positions()
         self.edges = obj.edges()
         self.rest_distances = geometry.euclidean_rest_distances(self.rest_positions)
         self.num_points = len(self.rest_positions)
@@ -146,6 +163,8 @@ class Scene:
 
     def _build(self, gp: np.ndarray, arm_bases: np.ndarray | None) -> None:
         spec = mujoco.MjSpec.from_string(_flexcomp_xml(self.spec_object))
+        for name, p in zip(spec.flexes[0].vertbody, self.spec_object.initial_positions(), strict=True):
+            spec.body(name).pos = p
         for k, prim in enumerate(self.obstacles):
             add_obstacle_geom(spec.worldbody, prim, f"obstacle{k}")
         rot0 = _look_down()
@@ -189,6 +208,14 @@ class Scene:
         )
         self.data = mujoco.MjData(self.model)
         self._flex_id = 0
+        # Slide dofs of the free vertices (flex vertex bodies may not carry joint damping, so the
+        # drag is applied as a generalised force before every physics step).
+        vb = self.model.flex_vertbodyid
+        free = [b for b in vb if self.model.body_mocapid[b] < 0 and self.model.body_dofnum[b] == 3]
+        self._vertex_dofs = np.concatenate(
+            [self.model.body_dofadr[b] + np.arange(3) for b in free]
+        ) if free else np.zeros(0, dtype=int)
+        self._drag = self.spec_object.drag * self.spec_object.mass / self.num_points
         self._gripper_body_ids = np.array(
             [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, n) for n in self._gripper_bodies]
         )
@@ -266,7 +293,7 @@ class Scene:
                 d.mocap_quat[self._mocap_ids[g]] = quat
         mujoco.mj_forward(m, d)
         for _ in range(self.settle_steps):
-            mujoco.mj_step(m, d)
+            self._physics_step()
         d.time = 0.0
         self.clipped = np.zeros(self.num_grippers, dtype=bool)
         return self.observe()
@@ -345,7 +372,7 @@ class Scene:
                 mujoco.mju_quatIntegrate(q, t[g, 3:], h)
                 mujoco.mju_normalize4(q)
                 d.mocap_quat[k] = q
-            mujoco.mj_step(m, d)
+            self._physics_step()
         return self.observe()
 
     def _step_arms(self, t: np.ndarray) -> None:
@@ -370,7 +397,12 @@ class Scene:
             a = (s + 1) / self.substeps
             q_ref = np.concatenate([(1 - a) * q0 + a * q1 for q0, q1 in targets])
             d.ctrl[:] = q_ref + self._lead * qdot
-            mujoco.mj_step(m, d)
+            self._physics_step()
+
+    def _physics_step(self) -> None:
+        d = self.data
+        d.qfrc_applied[self._vertex_dofs] = -self._drag * d.qvel[self._vertex_dofs]
+        mujoco.mj_step(self.model, d)
 
     def held_point_error(self, obs: Observation | None = None) -> float:
         """Largest distance of a held vertex from where its gripper holds it (m)."""
@@ -379,6 +411,6 @@ class Scene:
         for g in range(self.num_grippers):
             held = np.flatnonzero(self.grasp[g])
             want = o.gripper_pos[g] + (o.gripper_rot[g] @ self._initial_gripper_rot[g].T
-                                       @ (self.rest_positions[held] - self._initial_gripper_pos[g]).T).T
+                                       @ (self.initial_positions[held] - self._initial_gripper_pos[g]).T).T
             err = max(err, float(np.linalg.norm(o.points[held] - want, axis=1).max()))
         return err

@@ -31,8 +31,10 @@ def _rope(n: int, z: float, y: float = 0.0) -> ObjectSpec:
     return ObjectSpec("rope", (n, 1), (length, 0.01), (-length / 2, y, z), mass=0.05, radius=0.01)
 
 
-def _cloth(nx: int, ny: int, sx: float, sy: float, z: float, y0: float = 0.0) -> ObjectSpec:
-    return ObjectSpec("cloth", (nx, ny), (sx, sy), (-sx / 2, y0, z), mass=0.1, radius=0.005)
+def _cloth(nx: int, ny: int, sx: float, sy: float, z: float, y0: float = 0.0,
+           hang: bool = False) -> ObjectSpec:
+    return ObjectSpec("cloth", (nx, ny), (sx, sy), (-sx / 2, y0, z), mass=0.1, radius=0.005,
+                      hang=hang)
 
 
 def _rope_ends(spec: ObjectSpec) -> np.ndarray:
@@ -68,7 +70,7 @@ def rope_matching_zig_path(arms: bool = False, resolution: float = 1.0) -> Scene
 
 def cloth_passing_single_pole(arms: bool = False, resolution: float = 1.0) -> Scene:
     nx, ny = max(2, round(30 * resolution)), max(2, round(50 * resolution))
-    obj = _cloth(nx, ny, 0.3, 0.5, 0.75, y0=-0.25)
+    obj = _cloth(nx, ny, 0.3, 0.5, 0.75, y0=-0.25, hang=True)
     obstacles = (
         ob.Cylinder([0.0, 0.35, 0.35], [0, 0, 1], 0.04, 0.35),
         table((0.0, 0.0, 0.0), 0.6, 0.7),
@@ -79,7 +81,7 @@ def cloth_passing_single_pole(arms: bool = False, resolution: float = 1.0) -> Sc
 
 def cloth_covering_two_cylinders(arms: bool = False, resolution: float = 0.5) -> Scene:
     n = 20  # DESIGN §7: 20 x 20 (``resolution`` applies to the 0.3 x 0.5 m cloths only)
-    obj = _cloth(n, n, 0.4, 0.4, 0.6, y0=-0.3)
+    obj = _cloth(n, n, 0.4, 0.4, 0.6, y0=-0.3, hang=True)
     obstacles = (
         table((0.0, 0.2, 0.0), 0.7, 0.7),
         ob.Cylinder([0.0, 0.25, 0.15], [0, 0, 1], 0.1, 0.15),

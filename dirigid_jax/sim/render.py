@@ -1,0 +1,125 @@
+"""Offscreen images and MP4s of a scene: MuJoCo's renderer (EGL or OSMesa), matplotlib fallback.
+
+:func:`renderer_backend` reports which one this machine gives. Set ``MUJOCO_GL`` before MuJoCo
+is first imported to choose (``egl`` is tried first by :func:`prepare_gl`); on a machine with no
+usable OpenGL, frames are drawn as a matplotlib 3-D scatter of the points and grippers.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_BACKEND: str | None = None
+
+
+def prepare_gl() -> None:
+    """Pick EGL unless the caller chose a GL platform already (must run before rendering)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _try_mujoco(model: Any, width: int, height: int) -> Any:
+    import mujoco
+
+    return mujoco.Renderer(model, height=height, width=width)
+
+
+def renderer_backend(model: Any) -> str:
+    """``"mujoco-<platform>"`` if MuJoCo's offscreen renderer works here, else ``"matplotlib"``."""
+    global _BACKEND
+    if _BACKEND is None:
+        try:
+            r = _try_mujoco(model, 32, 32)
+            r.close()
+            _BACKEND = f"mujoco-{os.environ.get('MUJOCO_GL', 'default')}"
+        except Exception:  # noqa: BLE001 - any GL failure means: fall back
+            _BACKEND = "matplotlib"
+    return _BACKEND
+
+
+class FrameRecorder:
+    """Collects frames of a scene (one per call) with whichever backend works."""
+
+    def __init__(self, scene: Any, width: int = 480, height: int = 360,
+                 camera: dict[str, float] | None = None) -> None:
+        self.scene = scene
+        self.width, self.height = width, height
+        self.frames: list[np.ndarray] = []
+        self.backend = renderer_backend(scene.model)
+        self._renderer = None
+        self._camera = None
+        if self.backend != "matplotlib":
+            import mujoco
+
+            self._renderer = _try_mujoco(scene.model, width, height)
+            cam = mujoco.MjvCamera()
+            cam.lookat[:] = np.asarray(scene.observe().points).mean(axis=0)
+            cam.distance = 1.6
+            cam.azimuth = 60.0
+            cam.elevation = -30.0
+            for k, v in (camera or {}).items():
+                setattr(cam, k, v)
+            self._camera = cam
+
+    def capture(self) -> np.ndarray:
+        if self._renderer is not None:
+            self._renderer.update_scene(self.scene.data, camera=self._camera)
+            frame = self._renderer.render().copy()
+        else:
+            frame = _matplotlib_frame(self.scene, self.width, self.height)
+        self.frames.append(frame)
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def _matplotlib_frame(scene: Any, width: int, height: int) -> np.ndarray:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    obs = scene.observe()
+    fig = plt.figure(figsize=(width / 100, height / 100), dpi=100)
+    ax = fig.add_subplot(projection="3d")
+    p = obs.points
+    ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=4, c="tab:blue")
+    g = obs.gripper_pos
+    ax.scatter(g[:, 0], g[:, 1], g[:, 2], s=30, c="tab:red")
+    c = p.mean(axis=0)
+    for f, k in ((ax.set_xlim, 0), (ax.set_ylim, 1), (ax.set_zlim, 2)):
+        f(c[k] - 0.5, c[k] + 0.5)
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return img
+
+
+def save_png(frame: np.ndarray, path: str | Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    plt.imsave(p, frame)
+    return p
+
+
+def save_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: int = 30) -> Path | None:
+    """Write an MP4 with imageio-ffmpeg (its wheel carries ffmpeg); None if it is not installed."""
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        return None
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with imageio.get_writer(p, fps=fps, codec="libx264", macro_block_size=8) as w:
+        for f in frames:
+            w.append_data(np.asarray(f, dtype=np.uint8))
+    return p
