@@ -19,12 +19,12 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _timing  # noqa: E402
+import _timing
 
-import dirigid_jax as dj  # noqa: E402
-from dirigid_jax import controllers as ctl  # noqa: E402
-from dirigid_jax import obstacles as ob  # noqa: E402
-from dirigid_jax.constraints import ConstraintSettings  # noqa: E402
+import dirigid_jax as dj
+from dirigid_jax import controllers as ctl
+from dirigid_jax import obstacles as ob
+from dirigid_jax.constraints import ConstraintSettings
 
 PAPER_TABLE_I_S = {
     "rope-wrapping-cylinder": {"benchmark": 0.0055, "new": 0.0342},
@@ -83,20 +83,37 @@ def main(argv=None) -> int:
     reps = 5 if args.quick else 21
     obstacles = (ob.Plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0]),)
     cases = []
-    specs = [("rope", 29, 1.10), ("rope", 39, 1.15), ("cloth", (20, 20), 1.25), ("cloth", (30, 50), 1.1667)]
+    specs = [
+        ("rope", 29, 1.10),
+        ("rope", 39, 1.15),
+        ("cloth", (20, 20), 1.25),
+        ("cloth", (30, 50), 1.1667),
+    ]
     for kind, size, gamma_s in specs:
         rest_pos, obj, pairs, edges = make_scene(kind, size, gamma_s)
         settings = ConstraintSettings(gamma_s=gamma_s)
         controllers = {
-            ("new", "jax"): ctl.NewController(obj, pairs, obstacles=obstacles, settings=settings, backend="jax"),
-            ("new", "clarabel"): ctl.NewController(obj, pairs, obstacles=obstacles, settings=settings, backend="clarabel"),
+            ("new", "jax"): ctl.NewController(
+                obj, pairs, obstacles=obstacles, settings=settings, backend="jax"
+            ),
+            ("new", "clarabel"): ctl.NewController(
+                obj, pairs, obstacles=obstacles, settings=settings, backend="clarabel"
+            ),
             ("numerical", "jax"): ctl.NewController(
-                obj, pairs, obstacles=obstacles, settings=settings, backend="jax",
+                obj,
+                pairs,
+                obstacles=obstacles,
+                settings=settings,
+                backend="jax",
                 optimizer=ctl.OptimizerSettings(gradient="central"),
             ),
             ("benchmark", None): ctl.BenchmarkController(
-                obj, edges, rest_pos, dj.DiminishingRigidity(14.0, 14.0) if kind == "cloth" else None,
-                obstacles=obstacles, settings=ctl.BenchmarkSettings(gamma_s=gamma_s),
+                obj,
+                edges,
+                rest_pos,
+                dj.DiminishingRigidity(14.0, 14.0) if kind == "cloth" else None,
+                obstacles=obstacles,
+                settings=ctl.BenchmarkSettings(gamma_s=gamma_s),
             ),
         }
         for stretched in (False, True):
@@ -113,29 +130,48 @@ def main(argv=None) -> int:
                     int(info.model_evals) + int(info.gradient_evals) if name != "benchmark" else 1
                 )
                 row = {
-                    "object": kind, "points": int(obj.num_points), "controller": name,
-                    "backend": backend, "stretch_active": bool(getattr(info, "stretching_active", stretched)),
-                    "ms_per_call": ms, "model_evals_per_call": evals,
+                    "object": kind,
+                    "points": int(obj.num_points),
+                    "controller": name,
+                    "backend": backend,
+                    "stretch_active": bool(getattr(info, "stretching_active", stretched)),
+                    "ms_per_call": ms,
+                    "model_evals_per_call": evals,
                 }
                 if name != "benchmark":
                     row.update(
-                        iterations=int(info.iterations), status=int(info.status),
-                        objective_start=float(info.objective_start), objective_end=float(info.objective_end),
+                        iterations=int(info.iterations),
+                        status=int(info.status),
+                        objective_start=float(info.objective_start),
+                        objective_end=float(info.objective_end),
                         projections=int(info.projections),
                     )
                 cases.append(row)
                 row_ms[(name, backend)] = ms
-                print(f"{kind:5s} P={obj.num_points:5d} stretch={stretched!s:5s} {name:9s} {backend!s:8s} "
-                      f"{ms:9.3f} ms  evals {evals}")
+                print(
+                    f"{kind:5s} P={obj.num_points:5d} stretch={stretched!s:5s} {name:9s} {backend!s:8s} "
+                    f"{ms:9.3f} ms  evals {evals}"
+                )
             if ("numerical", "jax") in row_ms:
                 ratio = row_ms[("numerical", "jax")] / row_ms[("new", "jax")]
-                cases.append({"object": kind, "points": int(obj.num_points), "stretch_active": stretched,
-                              "numerical_over_new_jax": ratio})
+                cases.append(
+                    {
+                        "object": kind,
+                        "points": int(obj.num_points),
+                        "stretch_active": stretched,
+                        "numerical_over_new_jax": ratio,
+                    }
+                )
                 print(f"      numerical / new(jax) = {ratio:.1f}x")
-    _timing.write_json(args.out, {
-        "benchmark": "controller_time", "machine": _timing.machine(), "cases": cases,
-        "paper_table_i_s": PAPER_TABLE_I_S,
-    })
+    _timing.write_json(
+        args.out,
+        {
+            "benchmark": "controller_time",
+            "machine": _timing.machine(),
+            "cases": cases,
+            "paper_table_i_s": PAPER_TABLE_I_S,
+        },
+    )
     return 0
 
 

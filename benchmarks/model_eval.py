@@ -18,9 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _timing  # noqa: E402
+import _timing
 
-import dirigid_jax as dj  # noqa: E402
+import dirigid_jax as dj
 
 PAPER_TABLE_II_MS = {
     "rope-wrapping-cylinder": {"bullet": 0.686, "new_model": 0.029, "evals_per_call": 50.72},
@@ -50,7 +50,17 @@ def make_case(kind: str, n: int, grippers: int, dtype: np.dtype):
     obj = dj.DeformableObject.create(c(rest), grasp)
     state = dj.ObjectState.create(c(pts), c(pos), c(rot))
     params = dj.DirectionalRigidity(dtype.type(4.0), dtype.type(10.0), dtype.type(20.0))
-    return obj, state, params, c(pts), c(pos), c(rot), np.asarray(obj.geometry.closest), c(obj.geometry.rho), c(obj.geometry.theta)
+    return (
+        obj,
+        state,
+        params,
+        c(pts),
+        c(pos),
+        c(rot),
+        np.asarray(obj.geometry.closest),
+        c(obj.geometry.rho),
+        c(obj.geometry.theta),
+    )
 
 
 def numpy_predict(pts, pos, rot, closest, rho, theta, twist, k=(4.0, 10.0, 20.0)):
@@ -70,7 +80,9 @@ def numpy_predict(pts, pos, rot, closest, rho, theta, twist, k=(4.0, 10.0, 20.0)
     omega = np.einsum("gij,gj->gi", rot, twist[:, 3:])
     r = pts[:, None, :] - pos[None]
     rot_v = np.cross(np.broadcast_to(omega[None], r.shape), r)
-    return np.sum((theta * alpha * beta)[..., None] * v[None] + (theta * w_r)[..., None] * rot_v, axis=1)
+    return np.sum(
+        (theta * alpha * beta)[..., None] * v[None] + (theta * w_r)[..., None] * rot_v, axis=1
+    )
 
 
 def main(argv=None) -> int:
@@ -78,14 +90,24 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="fewer repeats (CI smoke run)")
     ap.add_argument("--batch", type=int, default=1024)
-    ap.add_argument("--gpu-candidates", type=int, default=0,
-                    help="also time this many candidates in one call (candidates per second)")
+    ap.add_argument(
+        "--gpu-candidates",
+        type=int,
+        default=0,
+        help="also time this many candidates in one call (candidates per second)",
+    )
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     reps = 15 if args.quick else 101
     cases = []
-    specs = [("rope", 29, 1), ("rope", 29, 2), ("rope", 39, 1), ("rope", 39, 2),
-             ("cloth", (20, 20), 2), ("cloth", (30, 50), 2)]
+    specs = [
+        ("rope", 29, 1),
+        ("rope", 29, 2),
+        ("rope", 39, 1),
+        ("rope", 39, 2),
+        ("cloth", (20, 20), 2),
+        ("cloth", (30, 50), 2),
+    ]
     for kind, n, g in specs:
         for dtype in (np.dtype(np.float64), np.dtype(np.float32)):
             obj, state, params, pts, pos, rot, closest, rho, theta = make_case(kind, n, g, dtype)
@@ -97,7 +119,9 @@ def main(argv=None) -> int:
             assert out.dtype == dtype, (out.dtype, dtype)
             ref = numpy_predict(pts, pos, rot, closest, rho, theta, twist)
             err = float(np.abs(np.asarray(out) - ref).max())
-            single = _timing.median_seconds(lambda: dj.predict(params, obj, state, tw_j), reps, inner=20)
+            single = _timing.median_seconds(
+                lambda: dj.predict(params, obj, state, tw_j), reps, inner=20
+            )
             batch = _timing.median_seconds(
                 lambda: dj.batch_predict(params, obj, state, tws_j), max(5, reps // 5)
             )
@@ -106,24 +130,39 @@ def main(argv=None) -> int:
             )
             npts = int(pts.shape[0])
             row = {
-                "object": kind, "points": npts, "grippers": g, "dtype": dtype.name,
-                "single_us": single * 1e6, "batch_us_per_candidate": batch * 1e6 / args.batch,
-                "numpy_us": npy * 1e6, "numpy_over_single": npy / single,
+                "object": kind,
+                "points": npts,
+                "grippers": g,
+                "dtype": dtype.name,
+                "single_us": single * 1e6,
+                "batch_us_per_candidate": batch * 1e6 / args.batch,
+                "numpy_us": npy * 1e6,
+                "numpy_over_single": npy / single,
                 "max_abs_diff_vs_numpy": err,
             }
             if args.gpu_candidates:
-                big = jnp.asarray((0.1 * rng.standard_normal((args.gpu_candidates, g, 6))).astype(dtype))
+                big = jnp.asarray(
+                    (0.1 * rng.standard_normal((args.gpu_candidates, g, 6))).astype(dtype)
+                )
                 t_big = _timing.median_seconds(lambda: dj.batch_predict(params, obj, state, big), 5)
                 row["large_batch"] = args.gpu_candidates
                 row["candidates_per_second"] = args.gpu_candidates / t_big
             cases.append(row)
-            print(f"{kind:5s} P={npts:5d} G={g} {dtype.name:7s} single {single*1e6:8.1f} us  "
-                  f"batch {batch*1e6/args.batch:8.3f} us/cand  numpy {npy*1e6:8.1f} us"
-                  + (f"  {row['candidates_per_second']:.3g} cand/s" if args.gpu_candidates else ""))
-    _timing.write_json(args.out, {
-        "benchmark": "model_eval", "machine": _timing.machine(), "batch": args.batch,
-        "cases": cases, "paper_table_ii_ms": PAPER_TABLE_II_MS,
-    })
+            print(
+                f"{kind:5s} P={npts:5d} G={g} {dtype.name:7s} single {single * 1e6:8.1f} us  "
+                f"batch {batch * 1e6 / args.batch:8.3f} us/cand  numpy {npy * 1e6:8.1f} us"
+                + (f"  {row['candidates_per_second']:.3g} cand/s" if args.gpu_candidates else "")
+            )
+    _timing.write_json(
+        args.out,
+        {
+            "benchmark": "model_eval",
+            "machine": _timing.machine(),
+            "batch": args.batch,
+            "cases": cases,
+            "paper_table_ii_ms": PAPER_TABLE_II_MS,
+        },
+    )
     return 0
 
 

@@ -73,7 +73,9 @@ def array(
         else:
             dims[s] = size
     if any(isinstance(s, str) and dims[s] == 0 for s in spec):
-        raise ValueError(f"{name}: expected a non-empty array of shape {_fmt(spec, dims)}, got {shape}")
+        raise ValueError(
+            f"{name}: expected a non-empty array of shape {_fmt(spec, dims)}, got {shape}"
+        )
     if dtype is None:
         if isinstance(x, np.ndarray) and not np.issubdtype(x.dtype, np.floating):
             x = x.astype(float)
@@ -130,9 +132,8 @@ def grasp(name: str, x: Any, dims: dict[str, int]) -> jnp.ndarray:
     g = array(name, x, ("G", "P"), dims, finite=False)
     if is_concrete(x):
         gb = np.asarray(x)
-        if gb.dtype != bool:
-            if not np.all((gb == 0) | (gb == 1)):
-                raise ValueError(f"{name}: expected a boolean (G, P) matrix, got values other than 0/1")
+        if gb.dtype != bool and not np.all((gb == 0) | (gb == 1)):
+            raise ValueError(f"{name}: expected a boolean (G, P) matrix, got values other than 0/1")
         held = np.asarray(gb, dtype=bool).sum(axis=1)
         empty = np.flatnonzero(held == 0)
         if empty.size:

@@ -7,7 +7,7 @@ validation in ``__post_init__`` must only ever look at concrete values (see :fun
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, TypeVar
+from typing import Any, TypeVar, dataclass_transform
 
 import jax
 import numpy as np
@@ -15,13 +15,14 @@ import numpy as np
 T = TypeVar("T")
 
 
+def static_field(**kwargs: Any) -> Any:
+    return dataclasses.field(metadata={"static": True}, **kwargs)
+
+
+@dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, static_field))
 def pytree_dataclass(cls: type[T]) -> type[T]:
     """A frozen dataclass registered as a JAX pytree; fields marked ``static_field`` are aux data."""
     return jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(cls))
-
-
-def static_field(**kwargs: Any) -> Any:
-    return dataclasses.field(metadata={"static": True}, **kwargs)
 
 
 def is_concrete(x: Any) -> bool:

@@ -91,8 +91,14 @@ class ControlInfo:
 
 
 def _objective(
-    params: DirectionalRigidity, obj: DeformableObject, state: ObjectState, obstacles: Any,
-    dt: float, desired: Array, weights: Array, x: Array,
+    params: DirectionalRigidity,
+    obj: DeformableObject,
+    state: ObjectState,
+    obstacles: Any,
+    dt: float,
+    desired: Array,
+    weights: Array,
+    x: Array,
 ) -> Array:
     """Squared objective e(qdot)^2 (its gradient is finite everywhere; e = sqrt of it)."""
     pdot = predict_velocities(params, obj, state, x.reshape(-1, 6), obstacles, dt)
@@ -145,9 +151,7 @@ def optimize(
     # Start: 0 (or the warm start), moved into C if it lies outside.
     x0 = x_init
     x0_in = feasible(x0)
-    x0p, st0 = jax.lax.cond(
-        x0_in, lambda x: (x, jnp.asarray(Status.SOLVED, jnp.int32)), to_c, x0
-    )
+    x0p, st0 = jax.lax.cond(x0_in, lambda x: (x, jnp.asarray(Status.SOLVED, jnp.int32)), to_c, x0)
     start_ok = (st0 == Status.SOLVED) | (st0 == Status.FALLBACK)
     f_start = e(x0p)
     # Keep the better of the projected start and 0 when 0 is feasible (guarantees e <= e(0)).
@@ -161,7 +165,11 @@ def optimize(
 
     def gradient(x: Array) -> tuple[Array, Array, Array]:
         if opt.gradient == "central":
-            return _central_gradient(f2, x, opt.fd_step), jnp.asarray(2 * n, jnp.int32), jnp.asarray(0, jnp.int32)
+            return (
+                _central_gradient(f2, x, opt.fd_step),
+                jnp.asarray(2 * n, jnp.int32),
+                jnp.asarray(0, jnp.int32),
+            )
         return grad_f2(x), jnp.asarray(0, jnp.int32), jnp.asarray(1, jnp.int32)
 
     def outer_cond(s):  # type: ignore[no-untyped-def]
@@ -197,23 +205,38 @@ def optimize(
             }
 
         t0 = {
-            "k": jnp.asarray(0, jnp.int32), "step": step0, "accepted": jnp.asarray(False),
-            "x": x, "f": fx, "evals": jnp.asarray(0, jnp.int32), "proj": jnp.asarray(0, jnp.int32),
+            "k": jnp.asarray(0, jnp.int32),
+            "step": step0,
+            "accepted": jnp.asarray(False),
+            "x": x,
+            "f": fx,
+            "evals": jnp.asarray(0, jnp.int32),
+            "proj": jnp.asarray(0, jnp.int32),
             "fallback": jnp.asarray(False),
         }
         t = jax.lax.while_loop(ls_cond, ls_body, t0)
         rel = (fx - t["f"]) / jnp.maximum(fx, jnp.finfo(dtype).tiny)
         done = ~t["accepted"] | (rel < opt.rel_tol) | (gn == 0)
         return {
-            "x": t["x"], "f": t["f"], "it": s["it"] + 1, "done": done,
-            "evals": s["evals"] + t["evals"] + fd_evals, "grads": s["grads"] + g_evals,
-            "proj": s["proj"] + t["proj"], "fallback": s["fallback"] | t["fallback"],
+            "x": t["x"],
+            "f": t["f"],
+            "it": s["it"] + 1,
+            "done": done,
+            "evals": s["evals"] + t["evals"] + fd_evals,
+            "grads": s["grads"] + g_evals,
+            "proj": s["proj"] + t["proj"],
+            "fallback": s["fallback"] | t["fallback"],
         }
 
     s0 = {
-        "x": x0p, "f": f_start, "it": jnp.asarray(0, jnp.int32), "done": ~start_ok,
-        "evals": jnp.asarray(3, jnp.int32), "grads": jnp.asarray(0, jnp.int32),
-        "proj": (~x0_in).astype(jnp.int32), "fallback": st0 == Status.FALLBACK,
+        "x": x0p,
+        "f": f_start,
+        "it": jnp.asarray(0, jnp.int32),
+        "done": ~start_ok,
+        "evals": jnp.asarray(3, jnp.int32),
+        "grads": jnp.asarray(0, jnp.int32),
+        "proj": (~x0_in).astype(jnp.int32),
+        "fallback": st0 == Status.FALLBACK,
     }
     s = jax.lax.while_loop(outer_cond, outer_body, s0)
     status = jnp.where(
@@ -221,9 +244,15 @@ def optimize(
     ).astype(jnp.int32)
     x = jnp.where(start_ok, s["x"], zero)
     info = ControlInfo(
-        iterations=s["it"], model_evals=s["evals"], gradient_evals=s["grads"], projections=s["proj"],
-        objective_start=e_zero, objective_end=jnp.where(start_ok, s["f"], e_zero), status=status,
-        stretching_active=c.cone_active, active=active_constraints(x, c),
+        iterations=s["it"],
+        model_evals=s["evals"],
+        gradient_evals=s["grads"],
+        projections=s["proj"],
+        objective_start=e_zero,
+        objective_end=jnp.where(start_ok, s["f"], e_zero),
+        status=status,
+        stretching_active=c.cone_active,
+        active=active_constraints(x, c),
         max_violation=max_violation(x, c),
     )
     return x, info
@@ -272,22 +301,45 @@ class NewController:
         self._run = jax.jit(self._step)
 
     def _step(
-        self, params: DirectionalRigidity, obj: DeformableObject, state: ObjectState,
-        desired: Array, weights: Array, x_init: Array,
+        self,
+        params: DirectionalRigidity,
+        obj: DeformableObject,
+        state: ObjectState,
+        desired: Array,
+        weights: Array,
+        x_init: Array,
     ) -> tuple[Array, ControlInfo]:
         c = build_constraints(
-            self.settings, state.points, state.gripper_pos, obj.rest_distances, self.pairs,
+            self.settings,
+            state.points,
+            state.gripper_pos,
+            obj.rest_distances,
+            self.pairs,
             self.obstacles,
         )
         x, info = optimize(
-            params, obj, state, self.obstacles, c, desired, weights, x_init, self.settings.dt,
-            self.optimizer, self.backend, self.projector,
+            params,
+            obj,
+            state,
+            self.obstacles,
+            c,
+            desired,
+            weights,
+            x_init,
+            self.settings.dt,
+            self.optimizer,
+            self.backend,
+            self.projector,
         )
         return x.reshape(-1, 6), info
 
     def constraints(self, state: ObjectState) -> ConstraintSet:
         return build_constraints(
-            self.settings, state.points, state.gripper_pos, self.obj.rest_distances, self.pairs,
+            self.settings,
+            state.points,
+            state.gripper_pos,
+            self.obj.rest_distances,
+            self.pairs,
             self.obstacles,
         )
 
@@ -336,8 +388,11 @@ class BenchmarkInfo:
 
 
 def stretching_correction(
-    points: Float[Array, "P 3"], edges: Int[Array, "E 2"], rest_lengths: Float[Array, " E"],
-    gamma_s: float, gain: float = 0.5,
+    points: Float[Array, "P 3"],
+    edges: Int[Array, "E 2"],
+    rest_lengths: Float[Array, " E"],
+    gamma_s: float,
+    gain: float = 0.5,
 ) -> tuple[Float[Array, "P 3"], Int[Array, ""]]:
     """For every edge longer than gamma_s * rest: move each end toward the other by
     ``gain * (dist - rest)`` along the unit edge direction (a displacement, metres)."""
@@ -361,8 +416,14 @@ def combine_with_correction(
 
 
 def benchmark_control(
-    params: DiminishingRigidity, obj: DeformableObject, state: ObjectState,
-    edges: Array, rest_lengths: Array, obstacles: Any, desired: Array, weights: Array,
+    params: DiminishingRigidity,
+    obj: DeformableObject,
+    state: ObjectState,
+    edges: Array,
+    rest_lengths: Array,
+    obstacles: Any,
+    desired: Array,
+    weights: Array,
     settings: BenchmarkSettings,
 ) -> tuple[Array, BenchmarkInfo]:
     """Berenson 2013 (pure; jit it). Returns the twist (G, 6) and the info."""
@@ -376,7 +437,8 @@ def benchmark_control(
     wr = jnp.exp(-params.k_rot * rho)
     eye = jnp.eye(3, dtype=pd.dtype)
     blocks = jnp.concatenate(
-        [wt[..., None, None] * eye[None, None], wr[..., None, None] * _rotation_columns(state)], axis=-1
+        [wt[..., None, None] * eye[None, None], wr[..., None, None] * _rotation_columns(state)],
+        axis=-1,
     )
     jac = jnp.transpose(blocks, (0, 2, 1, 3)).reshape(-1, 6 * num_g)
     wv = jnp.repeat(weights, 3)
@@ -399,7 +461,9 @@ def benchmark_control(
     else:
         severity = jnp.zeros(num_g, pd.dtype)
     info = BenchmarkInfo(
-        stretched_edges=n_over, severity=severity, clamped=clamped,
+        stretched_edges=n_over,
+        severity=severity,
+        clamped=clamped,
         status=jnp.asarray(Status.SOLVED, jnp.int32),
     )
     return q, info

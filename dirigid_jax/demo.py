@@ -39,7 +39,10 @@ def _objects() -> dict[str, tuple[np.ndarray, dj.DeformableObject, dj.ObjectStat
 def run(out_dir: Path) -> dict[str, dict[str, float]]:
     summary: dict[str, dict[str, float]] = {}
     results = {}
-    models = {"directional": dj.DirectionalRigidity(k_r=10.0), "diminishing": dj.DiminishingRigidity()}
+    models = {
+        "directional": dj.DirectionalRigidity(k_r=10.0),
+        "diminishing": dj.DiminishingRigidity(),
+    }
     for name, (rest_pos, obj, state, pull) in _objects().items():
         for motion, twist in (("pull", pull), ("push", -pull)):
             for mname, params in models.items():

@@ -125,12 +125,14 @@ def mesh_rest_distances(rest_positions: Any, edges: Any) -> np.ndarray:
 def grasp_from_indices(num_points: int, indices_per_gripper: Sequence[Sequence[int]]) -> np.ndarray:
     """(G, P) bool grasp matrix from one list of held point indices per gripper."""
     g = np.zeros((len(indices_per_gripper), int(num_points)), dtype=bool)
-    for k, idx in enumerate(indices_per_gripper):
-        idx = np.atleast_1d(np.asarray(idx, dtype=int))
+    for k, held in enumerate(indices_per_gripper):
+        idx = np.atleast_1d(np.asarray(held, dtype=int))
         if idx.size == 0:
             raise ValueError(f"indices_per_gripper: gripper {k} holds no point")
         if idx.min() < 0 or idx.max() >= num_points:
-            raise ValueError(f"indices_per_gripper: gripper {k} has indices outside [0, {num_points})")
+            raise ValueError(
+                f"indices_per_gripper: gripper {k} has indices outside [0, {num_points})"
+            )
         g[k, idx] = True
     return g
 
@@ -161,9 +163,7 @@ class GraspGeometry:
     theta: Float[Array, "P G"]
 
 
-def grasp_geometry(
-    rest_distances: Float[Array, "P P"], grasp: Bool[Array, "G P"]
-) -> GraspGeometry:
+def grasp_geometry(rest_distances: Float[Array, "P P"], grasp: Bool[Array, "G P"]) -> GraspGeometry:
     """c(i, g) = argmin_{j held by g} rest[i, j], rho = that minimum, theta from DESIGN §4.
 
     theta_ig is proportional to 1 / rho_ig and sums to 1 over grippers; a point held by gripper g

@@ -142,9 +142,7 @@ def directional_terms(
     return alpha, beta, w_r
 
 
-def _rotational_velocity(
-    state: ObjectState, twist: Float[Array, "G 6"]
-) -> Float[Array, "P G 3"]:
+def _rotational_velocity(state: ObjectState, twist: Float[Array, "G 6"]) -> Float[Array, "P G 3"]:
     """(R_g omega_g) x (p_i - x_g): the rigid rotational velocity each gripper imparts."""
     omega_world = jnp.einsum("gij,gj->gi", state.gripper_rot, twist[:, 3:])
     r = state.points[:, None, :] - state.gripper_pos[None, :, :]
@@ -189,7 +187,9 @@ def predict_velocities(
 def _checked(params, obj, state, twist, obstacles, dt):  # type: ignore[no-untyped-def]
     # The finiteness check of the twist rides along in the same compiled call, so validation
     # costs no extra dispatch: the caller raises if ``ok`` is False.
-    return predict_velocities(params, obj, state, twist, obstacles, dt), jnp.all(jnp.isfinite(twist))
+    return predict_velocities(params, obj, state, twist, obstacles, dt), jnp.all(
+        jnp.isfinite(twist)
+    )
 
 
 _predict_jit = jax.jit(_checked)
@@ -305,15 +305,24 @@ def _assemble(trans_w: Float[Array, "P G"], rot_blocks: Float[Array, "P G 3 3"])
 
 @jax.jit
 def _directional_jacobian(
-    points: Array, rest: Array, grasp: Array, pos: Array, rot: Array, twist: Array,
-    k_g: Array, k_d: Array, k_r: Array,
+    points: Array,
+    rest: Array,
+    grasp: Array,
+    pos: Array,
+    rot: Array,
+    twist: Array,
+    k_g: Array,
+    k_d: Array,
+    k_r: Array,
 ) -> Array:
     geo = grasp_geometry(rest, grasp)
     state = ObjectState(points=points, gripper_pos=pos, gripper_rot=rot)
     params = DirectionalRigidity(k_g=k_g, k_D=k_d, k_r=k_r)
     alpha, beta, w_r = directional_terms(params, geo, points, twist)
     theta = geo.theta
-    return _assemble(theta * alpha * beta, (theta * w_r)[..., None, None] * _rotation_columns(state))
+    return _assemble(
+        theta * alpha * beta, (theta * w_r)[..., None, None] * _rotation_columns(state)
+    )
 
 
 @jax.jit
@@ -355,8 +364,15 @@ def directional_rigidity_jacobian(
     dims, p, rest, g, x, r = _raw_inputs(points, rest_distances, grasp, gripper_pos, gripper_rot)
     t = _checks.array("twist", _twist("twist", twist, dims["G"]), ("G", 6), dims)
     return _directional_jacobian(
-        p, rest, g, x, r, t,
-        _checks.scalar("k_g", k_g), _checks.scalar("k_D", k_D), _checks.scalar("k_r", k_r),
+        p,
+        rest,
+        g,
+        x,
+        r,
+        t,
+        _checks.scalar("k_g", k_g),
+        _checks.scalar("k_D", k_D),
+        _checks.scalar("k_r", k_r),
     )
 
 

@@ -19,7 +19,8 @@ stay finite for zero-length segments, points at a centre, and tangent rays.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Protocol, Union as TypingUnion
+from typing import Any, Protocol
+from typing import Union as TypingUnion
 
 import jax
 import jax.numpy as jnp
@@ -168,7 +169,9 @@ class Capsule(_Primitive):
     def sdf(self, x: Vec3) -> Scalar:
         w = self.b - self.a
         ww = jnp.dot(w, w)
-        s = jnp.clip(jnp.where(ww > 0, jnp.dot(x - self.a, w) / jnp.where(ww > 0, ww, 1.0), 0.0), 0.0, 1.0)
+        s = jnp.clip(
+            jnp.where(ww > 0, jnp.dot(x - self.a, w) / jnp.where(ww > 0, ww, 1.0), 0.0), 0.0, 1.0
+        )
         return safe_norm(x - (self.a + s * w)) - self.radius
 
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
@@ -207,7 +210,9 @@ class Cylinder(_Primitive):
             axis = jnp.asarray(an / length, dtype=jnp.asarray(axis).dtype)
         object.__setattr__(self, "axis", axis)
         object.__setattr__(self, "radius", _as_scalar("Cylinder.radius", self.radius))
-        object.__setattr__(self, "half_length", _as_scalar("Cylinder.half_length", self.half_length))
+        object.__setattr__(
+            self, "half_length", _as_scalar("Cylinder.half_length", self.half_length)
+        )
 
     def sdf(self, x: Vec3) -> Scalar:
         m = x - self.center
@@ -243,7 +248,7 @@ class Box(_Primitive):
 
     center: Vec3
     half_extents: Vec3
-    rotation: Float[Array, "3 3"] | None = None
+    rotation: Float[Array, "3 3"] = None  # type: ignore[assignment]  # None -> identity
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _as3("Box.center", self.center))

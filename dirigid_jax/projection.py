@@ -62,8 +62,13 @@ class ProjectionResult:
 
 
 def _problem(
-    x0: np.ndarray, radius: float, a: np.ndarray, b: np.ndarray, cone_g: np.ndarray,
-    cone_u: np.ndarray, cone_cos: float,
+    x0: np.ndarray,
+    radius: float,
+    a: np.ndarray,
+    b: np.ndarray,
+    cone_g: np.ndarray,
+    cone_u: np.ndarray,
+    cone_cos: float,
 ) -> tuple[scipy.sparse.csc_matrix, np.ndarray, np.ndarray, list[Any], tuple[int, ...]]:
     """Clarabel data (A with a fixed sparsity pattern, b, q, cones) and the structure key."""
     n = x0.shape[0]
@@ -126,7 +131,14 @@ class ClarabelProjector:
         self.solves = 0
 
     def solve(
-        self, x0: Any, radius: Any, a: Any, b: Any, cone_g: Any, cone_u: Any, cone_cos: float,
+        self,
+        x0: Any,
+        radius: Any,
+        a: Any,
+        b: Any,
+        cone_g: Any,
+        cone_u: Any,
+        cone_cos: float,
         cone_active: bool,
     ) -> tuple[np.ndarray, int, int]:
         x0 = np.asarray(x0, dtype=float)
@@ -147,7 +159,11 @@ class ClarabelProjector:
         amat, bb, q, cones, key = _problem(x0, float(radius), a, b, cg, cu, float(cone_cos))
         with self._lock:
             cached = self._solvers.get(key)
-            if cached is not None and np.array_equal(cached[1], amat.data) and np.array_equal(cached[2], bb):
+            if (
+                cached is not None
+                and np.array_equal(cached[1], amat.data)
+                and np.array_equal(cached[2], bb)
+            ):
                 # Same constraints (the usual case inside one controller call): only q changes.
                 solver = cached[0]
                 solver.update(q=q)
@@ -179,10 +195,18 @@ def project_clarabel_host(
     """Clarabel projection from the host (NumPy in, NumPy out wrapped as a result)."""
     proj = projector or DEFAULT_PROJECTOR
     x, status, it = proj.solve(
-        x0, c.radius, c.halfspace_normal, c.halfspace_offset, c.cone_gripper, c.cone_axis,
-        c.cone_cos, bool(c.cone_active),
+        x0,
+        c.radius,
+        c.halfspace_normal,
+        c.halfspace_offset,
+        c.cone_gripper,
+        c.cone_axis,
+        c.cone_cos,
+        bool(c.cone_active),
     )
-    return ProjectionResult(jnp.asarray(x), jnp.asarray(status, jnp.int32), jnp.asarray(it, jnp.int32))
+    return ProjectionResult(
+        jnp.asarray(x), jnp.asarray(status, jnp.int32), jnp.asarray(it, jnp.int32)
+    )
 
 
 def project_clarabel_in_jit(
@@ -202,8 +226,16 @@ def project_clarabel_in_jit(
         jax.ShapeDtypeStruct((), jnp.int32),
     )
     x, status, it = jax.pure_callback(
-        host, shapes, x0, c.radius, c.halfspace_normal, c.halfspace_offset, c.cone_gripper,
-        c.cone_axis, c.cone_active, vmap_method="sequential",
+        host,
+        shapes,
+        x0,
+        c.radius,
+        c.halfspace_normal,
+        c.halfspace_offset,
+        c.cone_gripper,
+        c.cone_axis,
+        c.cone_active,
+        vmap_method="sequential",
     )
     return ProjectionResult(x, status, it)
 
@@ -238,7 +270,9 @@ def _proj_cone(v: Array, u: Array, cos: float) -> Array:
 
 
 def project_dykstra(
-    x0: Float[Array, " n"], c: ConstraintSet, sweeps: int = DYKSTRA_SWEEPS,
+    x0: Float[Array, " n"],
+    c: ConstraintSet,
+    sweeps: int = DYKSTRA_SWEEPS,
     tol: float = FEASIBILITY_TOL,
 ) -> ProjectionResult:
     """Dykstra's alternating projections (exact nearest point in the limit), bounded sweeps."""
@@ -277,7 +311,12 @@ def project_dykstra(
         done = (max_violation(x, c) <= tol) & (step <= DYKSTRA_STEP_TOL)
         return (it < sweeps) & ~done
 
-    init = (x0, jnp.zeros((num_sets, n), x0.dtype), jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, x0.dtype))
+    init = (
+        x0,
+        jnp.zeros((num_sets, n), x0.dtype),
+        jnp.asarray(0, jnp.int32),
+        jnp.asarray(jnp.inf, x0.dtype),
+    )
     x, _, it, step = jax.lax.while_loop(cond, sweep, init)
     ok = (max_violation(x, c) <= tol) & (step <= DYKSTRA_STEP_TOL)
     # Exact emptiness test for the common case: a half-space that excludes the whole ball.
@@ -289,7 +328,9 @@ def project_dykstra(
 
 
 def project_in_jit(
-    x0: Float[Array, " n"], c: ConstraintSet, backend: str = "jax",
+    x0: Float[Array, " n"],
+    c: ConstraintSet,
+    backend: str = "jax",
     projector: ClarabelProjector | None = None,
 ) -> ProjectionResult:
     """Projection usable inside jit: ``"jax"`` (Dykstra, Clarabel fallback) or ``"clarabel"``."""
@@ -308,7 +349,9 @@ def project_in_jit(
 
 
 def project(
-    x0: Any, constraints: ConstraintSet, backend: str = "clarabel",
+    x0: Any,
+    constraints: ConstraintSet,
+    backend: str = "clarabel",
     projector: ClarabelProjector | None = None,
 ) -> ProjectionResult:
     """Nearest point of C to ``x0`` (6G,). Public entry point; see the module docstring."""

@@ -12,7 +12,9 @@ def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
     return Rotation.random(n, random_state=int(rng.integers(1 << 31))).as_matrix()
 
 
-def rope_case(rng: np.random.Generator, num_points: int = 12, grippers: int = 2, slack: float = 0.0):
+def rope_case(
+    rng: np.random.Generator, num_points: int = 12, grippers: int = 2, slack: float = 0.0
+):
     """A rope with one or two end grippers; ``slack`` > 0 bends and compresses it."""
     rest_pos = dj.rope_rest_positions(num_points, 0.02)
     rest = dj.euclidean_rest_distances(rest_pos)

@@ -93,9 +93,14 @@ def _random_set(rng, n_grippers=2, cones=True, offset=0.05):
     u = rng.standard_normal((2, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     return ConstraintSet(
-        radius=jnp.asarray(0.2), halfspace_normal=jnp.asarray(a), halfspace_offset=jnp.asarray(b),
-        cone_gripper=jnp.asarray([0, 1]), cone_axis=jnp.asarray(u), cone_active=jnp.asarray(cones),
-        cone_cos=0.4, num_grippers=n_grippers,
+        radius=jnp.asarray(0.2),
+        halfspace_normal=jnp.asarray(a),
+        halfspace_offset=jnp.asarray(b),
+        cone_gripper=jnp.asarray([0, 1]),
+        cone_axis=jnp.asarray(u),
+        cone_active=jnp.asarray(cones),
+        cone_cos=0.4,
+        num_grippers=n_grippers,
     )
 
 
@@ -113,9 +118,14 @@ def _cvxpy_projection(x0, c: ConstraintSet):
             cons.append(cp.SOC(np.asarray(c.cone_axis)[m] @ v, c.cone_cos * v))
     prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(x - x0)), cons)
     prob.solve(
-        solver=cp.CLARABEL, tol_gap_abs=1e-14, tol_gap_rel=1e-14, tol_feas=1e-14,
-        tol_ktratio=1e-12, static_regularization_constant=1e-12,
-        iterative_refinement_reltol=1e-15, iterative_refinement_abstol=1e-15,
+        solver=cp.CLARABEL,
+        tol_gap_abs=1e-14,
+        tol_gap_rel=1e-14,
+        tol_feas=1e-14,
+        tol_ktratio=1e-12,
+        static_regularization_constant=1e-12,
+        iterative_refinement_reltol=1e-15,
+        iterative_refinement_abstol=1e-15,
     )
     return prob.status, (None if x.value is None else x.value), cons
 
@@ -178,9 +188,14 @@ def test_infeasible_set_gives_status_and_zero_motion():
     c = _random_set(rng, cones=False)
     # A half-space that excludes the whole velocity ball (gripper already deep inside l_c).
     c = ConstraintSet(
-        radius=c.radius, halfspace_normal=c.halfspace_normal,
-        halfspace_offset=jnp.asarray([-0.5, 0.1]), cone_gripper=c.cone_gripper,
-        cone_axis=c.cone_axis, cone_active=c.cone_active, cone_cos=c.cone_cos, num_grippers=2,
+        radius=c.radius,
+        halfspace_normal=c.halfspace_normal,
+        halfspace_offset=jnp.asarray([-0.5, 0.1]),
+        cone_gripper=c.cone_gripper,
+        cone_axis=c.cone_axis,
+        cone_active=c.cone_active,
+        cone_cos=c.cone_cos,
+        num_grippers=2,
     )
     for backend in ("clarabel", "jax"):
         res = project(np.ones(12), c, backend=backend)
@@ -190,9 +205,14 @@ def test_infeasible_set_gives_status_and_zero_motion():
     a = np.zeros((2, 12))
     a[0, 0], a[1, 0] = 1.0, -1.0
     c2 = ConstraintSet(
-        radius=jnp.asarray(0.2), halfspace_normal=jnp.asarray(a), halfspace_offset=jnp.asarray([-0.1, -0.05]),
-        cone_gripper=c.cone_gripper, cone_axis=c.cone_axis, cone_active=jnp.asarray(False),
-        cone_cos=0.4, num_grippers=2,
+        radius=jnp.asarray(0.2),
+        halfspace_normal=jnp.asarray(a),
+        halfspace_offset=jnp.asarray([-0.1, -0.05]),
+        cone_gripper=c.cone_gripper,
+        cone_axis=c.cone_axis,
+        cone_active=jnp.asarray(False),
+        cone_cos=0.4,
+        num_grippers=2,
     )
     for backend in ("clarabel", "jax"):
         res = project(np.ones(12), c2, backend=backend)
@@ -257,13 +277,20 @@ def test_warm_start_and_numerical_variant_agree():
     state = _state(rng, 1.0, 0.2)
     desired = _desired(rng)
     q, info = CONTROLLERS["jax"](state, desired)
-    q2, info2 = CONTROLLERS["jax"](state, desired, warm_start=q)
+    _, info2 = CONTROLLERS["jax"](state, desired, warm_start=q)
     assert float(info2.objective_end) <= float(info.objective_end) + 1e-12
-    num = ctl.NewController(OBJ, PAIRS, obstacles=OBSTACLES, settings=SETTINGS,
-                            optimizer=ctl.OptimizerSettings(gradient="central"))
-    q3, info3 = num(state, desired)
+    num = ctl.NewController(
+        OBJ,
+        PAIRS,
+        obstacles=OBSTACLES,
+        settings=SETTINGS,
+        optimizer=ctl.OptimizerSettings(gradient="central"),
+    )
+    _, info3 = num(state, desired)
     assert int(info3.model_evals) >= 24 * int(info3.iterations)
-    assert abs(float(info3.objective_end) - float(info.objective_end)) < 1e-3 * float(info.objective_start)
+    assert abs(float(info3.objective_end) - float(info.objective_end)) < 1e-3 * float(
+        info.objective_start
+    )
 
 
 def test_benchmark_controller_equals_damped_least_squares():
@@ -273,12 +300,19 @@ def test_benchmark_controller_equals_damped_least_squares():
     state = dj.ObjectState.create(pts, pts[[0, -1]] + 0.3 * np.eye(3)[2], np.stack([np.eye(3)] * 2))
     desired = 0.001 * rng.standard_normal((P, 3))
     w = rng.uniform(0.5, 2.0, P)
-    bench = ctl.BenchmarkController(OBJ, dj.rope_edges(P), REST_POS, settings=ctl.BenchmarkSettings(damping=1e-3))
+    bench = ctl.BenchmarkController(
+        OBJ, dj.rope_edges(P), REST_POS, settings=ctl.BenchmarkSettings(damping=1e-3)
+    )
     q, info = bench(state, desired, w)
     assert int(info.stretched_edges) == 0 and not bool(np.any(info.clamped))
     jac = ref.diminishing_jacobian(
-        np.asarray(state.points), REST, GRASP, np.asarray(state.gripper_pos),
-        np.asarray(state.gripper_rot), 10.0, 10.0,
+        np.asarray(state.points),
+        REST,
+        GRASP,
+        np.asarray(state.gripper_pos),
+        np.asarray(state.gripper_rot),
+        10.0,
+        10.0,
     )
     wm = np.diag(np.repeat(w, 3))
     want = np.linalg.solve(jac.T @ wm @ jac + 1e-3 * np.eye(12), jac.T @ wm @ desired.ravel())

@@ -24,8 +24,12 @@ def _cases():
     rng = np.random.default_rng(0)
     out = []
     for kind, grippers, slack in [
-        ("rope", 1, 0.0), ("rope", 1, 0.3), ("rope", 2, 0.0), ("rope", 2, 0.4),
-        ("cloth", 2, 0.0), ("cloth", 2, 0.3),
+        ("rope", 1, 0.0),
+        ("rope", 1, 0.3),
+        ("rope", 2, 0.0),
+        ("rope", 2, 0.4),
+        ("cloth", 2, 0.0),
+        ("cloth", 2, 0.3),
     ]:
         for zero_twist in (False, True):
             if kind == "rope":
@@ -66,10 +70,14 @@ def test_predict_equals_jacobian_times_twist(case):
     obj = dj.DeformableObject.create(rest, grasp)
     state = dj.ObjectState.create(pts, pos, rot)
     for params, jac in [
-        (dj.DirectionalRigidity(4.0, 10.0, 20.0),
-         ref.directional_jacobian(pts, rest, grasp, pos, rot, twist, 4.0, 10.0, 20.0)),
-        (dj.DiminishingRigidity(10.0, 10.0),
-         ref.diminishing_jacobian(pts, rest, grasp, pos, rot, 10.0, 10.0)),
+        (
+            dj.DirectionalRigidity(4.0, 10.0, 20.0),
+            ref.directional_jacobian(pts, rest, grasp, pos, rot, twist, 4.0, 10.0, 20.0),
+        ),
+        (
+            dj.DiminishingRigidity(10.0, 10.0),
+            ref.diminishing_jacobian(pts, rest, grasp, pos, rot, 10.0, 10.0),
+        ),
     ]:
         got = np.asarray(dj.predict(params, obj, state, twist))
         np.testing.assert_allclose(got.ravel(), jac @ twist.ravel(), atol=REFERENCE_TOL, rtol=0)
@@ -131,7 +139,9 @@ def test_predict_gradients_match_finite_differences(params, obstacles):
         return dj.predict_velocities(params, obj, dj.ObjectState(pts, pos, rot), t, obstacles, 0.05)
 
     def f_points(p):
-        return dj.predict_velocities(params, obj, dj.ObjectState(p, pos, rot), twist, obstacles, 0.05)
+        return dj.predict_velocities(
+            params, obj, dj.ObjectState(p, pos, rot), twist, obstacles, 0.05
+        )
 
     check_grads(f_twist, (twist,), order=1, modes=("fwd", "rev"), eps=1e-6)
     check_grads(f_points, (pts,), order=1, modes=("fwd", "rev"), eps=1e-6)
@@ -192,15 +202,17 @@ def test_finite_at_zero_twist_held_and_coincident_points(obstacles):
 def test_weight_ranges(seed, kind, slack, k):
     rng = np.random.default_rng(seed)
     if kind == "cloth":
-        pts, rest, grasp, pos, rot = cloth_case(rng, slack=slack)
+        pts, rest, grasp, _, _ = cloth_case(rng, slack=slack)
     else:
-        pts, rest, grasp, pos, rot = rope_case(rng, 9, 1 if kind == "rope1" else 2, slack)
+        pts, rest, grasp, _, _ = rope_case(rng, 9, 1 if kind == "rope1" else 2, slack)
     obj = dj.DeformableObject.create(rest, grasp)
     theta = np.asarray(obj.geometry.theta)
     np.testing.assert_allclose(theta.sum(axis=1), 1.0, atol=1e-12)
     assert np.all((theta >= 0) & (theta <= 1))
     twist = jnp.asarray(rng.standard_normal((grasp.shape[0], 6)))
-    alpha, beta, w_r = directional_terms(dj.DirectionalRigidity(*k), obj.geometry, jnp.asarray(pts), twist)
+    alpha, beta, w_r = directional_terms(
+        dj.DirectionalRigidity(*k), obj.geometry, jnp.asarray(pts), twist
+    )
     alpha, beta, w_r = map(np.asarray, (alpha, beta, w_r))
     assert np.all((alpha > 0) & (alpha <= 1))
     assert np.all((beta >= 0) & (beta <= 1))
@@ -219,7 +231,9 @@ def test_weight_ranges(seed, kind, slack, k):
 def test_pulling_taut_rope_away_moves_every_point_with_gripper(n, spacing, speed, direction):
     d = np.asarray(direction) / np.linalg.norm(direction)
     rest_pos = dj.rope_rest_positions(n, spacing, direction=d)
-    obj = dj.DeformableObject.create(dj.euclidean_rest_distances(rest_pos), dj.grasp_from_indices(n, [[0]]))
+    obj = dj.DeformableObject.create(
+        dj.euclidean_rest_distances(rest_pos), dj.grasp_from_indices(n, [[0]])
+    )
     state = dj.ObjectState.create(rest_pos, rest_pos[:1], np.eye(3)[None])
     v = -speed * d  # away from the rope, along its axis
     twist = np.concatenate([v, np.zeros(3)])[None]
@@ -230,7 +244,9 @@ def test_pulling_taut_rope_away_moves_every_point_with_gripper(n, spacing, speed
 def test_pushing_slack_rope_moves_far_points_less():
     """The directional effect of Fig. 1: pushing toward the rope transmits less than pulling."""
     rest_pos = dj.rope_rest_positions(20, 0.02)
-    obj = dj.DeformableObject.create(dj.euclidean_rest_distances(rest_pos), dj.grasp_from_indices(20, [[0]]))
+    obj = dj.DeformableObject.create(
+        dj.euclidean_rest_distances(rest_pos), dj.grasp_from_indices(20, [[0]])
+    )
     state = dj.ObjectState.create(rest_pos, rest_pos[:1], np.eye(3)[None])
     pull = np.asarray(dj.predict(dj.DirectionalRigidity(), obj, state, [[-0.1, 0, 0, 0, 0, 0]]))
     push = np.asarray(dj.predict(dj.DirectionalRigidity(), obj, state, [[0.1, 0, 0, 0, 0, 0]]))

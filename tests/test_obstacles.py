@@ -23,11 +23,28 @@ SURFACE_TOL = 1e-9
 ROT = Rotation.from_euler("xyz", [0.3, -0.5, 0.9]).as_matrix()
 
 PRIMS = {
-    "sphere": (ob.Sphere([0.1, 0.0, 0.2], 0.15), lambda x: ref.sdf_sphere(x, np.array([0.1, 0.0, 0.2]), 0.15)),
-    "plane": (ob.Plane([0, 0, -0.1], [0.2, 0.1, 1.0]), lambda x: ref.sdf_plane(x, np.array([0, 0, -0.1]), np.array([0.2, 0.1, 1.0]))),
-    "capsule": (ob.Capsule([-0.1, 0.0, 0.0], [0.2, 0.1, 0.1], 0.08), lambda x: ref.sdf_capsule(x, np.array([-0.1, 0.0, 0.0]), np.array([0.2, 0.1, 0.1]), 0.08)),
-    "cylinder": (ob.Cylinder([0.0, 0.1, 0.0], [0.3, 0.0, 1.0], 0.1, 0.2), lambda x: ref.sdf_cylinder(x, np.array([0.0, 0.1, 0.0]), np.array([0.3, 0.0, 1.0]), 0.1, 0.2)),
-    "box": (ob.Box([0.0, 0.0, 0.1], [0.1, 0.2, 0.05], ROT), lambda x: ref.sdf_box(x, np.array([0.0, 0.0, 0.1]), np.array([0.1, 0.2, 0.05]), ROT)),
+    "sphere": (
+        ob.Sphere([0.1, 0.0, 0.2], 0.15),
+        lambda x: ref.sdf_sphere(x, np.array([0.1, 0.0, 0.2]), 0.15),
+    ),
+    "plane": (
+        ob.Plane([0, 0, -0.1], [0.2, 0.1, 1.0]),
+        lambda x: ref.sdf_plane(x, np.array([0, 0, -0.1]), np.array([0.2, 0.1, 1.0])),
+    ),
+    "capsule": (
+        ob.Capsule([-0.1, 0.0, 0.0], [0.2, 0.1, 0.1], 0.08),
+        lambda x: ref.sdf_capsule(x, np.array([-0.1, 0.0, 0.0]), np.array([0.2, 0.1, 0.1]), 0.08),
+    ),
+    "cylinder": (
+        ob.Cylinder([0.0, 0.1, 0.0], [0.3, 0.0, 1.0], 0.1, 0.2),
+        lambda x: ref.sdf_cylinder(
+            x, np.array([0.0, 0.1, 0.0]), np.array([0.3, 0.0, 1.0]), 0.1, 0.2
+        ),
+    ),
+    "box": (
+        ob.Box([0.0, 0.0, 0.1], [0.1, 0.2, 0.05], ROT),
+        lambda x: ref.sdf_box(x, np.array([0.0, 0.0, 0.1]), np.array([0.1, 0.2, 0.05]), ROT),
+    ),
 }
 
 
@@ -122,7 +139,9 @@ def test_no_obstacles_is_identity_and_zero_velocity_is_finite():
     g = jax.jacrev(f)(jnp.zeros((3, 3)))
     assert bool(jnp.all(jnp.isfinite(g)))
     # A query exactly at a sphere's centre: normal is 0, value and gradient stay finite.
-    h = jax.jacrev(lambda x: ob.project_velocities(x, jnp.ones((1, 3)), sphere, 0.01))(jnp.array([[0, 0, 0.5]]))
+    h = jax.jacrev(lambda x: ob.project_velocities(x, jnp.ones((1, 3)), sphere, 0.01))(
+        jnp.array([[0, 0, 0.5]])
+    )
     assert bool(jnp.all(jnp.isfinite(h)))
 
 
@@ -145,17 +164,17 @@ def test_projected_step_never_ends_inside(name, p, v):
 
 
 def test_constructors_validate():
-    with pytest.raises(ValueError, match="Sphere.radius"):
+    with pytest.raises(ValueError, match=r"Sphere\.radius"):
         ob.Sphere([0, 0, 0], -1.0)
-    with pytest.raises(ValueError, match="Sphere.center"):
+    with pytest.raises(ValueError, match=r"Sphere\.center"):
         ob.Sphere([0, 0], 1.0)
-    with pytest.raises(ValueError, match="Plane.normal"):
+    with pytest.raises(ValueError, match=r"Plane\.normal"):
         ob.Plane([0, 0, 0], [0, 0, 0])
-    with pytest.raises(ValueError, match="Box.rotation"):
+    with pytest.raises(ValueError, match=r"Box\.rotation"):
         ob.Box([0, 0, 0], [1, 1, 1], np.ones((3, 3)))
-    with pytest.raises(ValueError, match="Box.half_extents"):
+    with pytest.raises(ValueError, match=r"Box\.half_extents"):
         ob.Box([0, 0, 0], [1, -1, 1])
-    with pytest.raises(ValueError, match="Cylinder.center"):
+    with pytest.raises(ValueError, match=r"Cylinder\.center"):
         ob.Cylinder([0, 0, np.nan], [0, 0, 1], 0.1, 0.2)
     with pytest.raises(ValueError, match="obstacles"):
         dj.project_onto_obstacles(np.zeros((2, 3)), np.zeros((2, 3)), "table", 0.01)

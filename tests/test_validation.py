@@ -20,8 +20,14 @@ def rope():
 
 def _args(rope, **over):
     pts, rest, grasp, pos, rot = rope
-    a = dict(points=pts, rest_distances=rest, grasp=grasp, gripper_pos=pos, gripper_rot=rot,
-             twist=np.zeros((2, 6)))
+    a = dict(
+        points=pts,
+        rest_distances=rest,
+        grasp=grasp,
+        gripper_pos=pos,
+        gripper_rot=rot,
+        twist=np.zeros((2, 6)),
+    )
     a.update(over)
     return a
 

@@ -36,8 +36,12 @@ IIWA14_LINK_MASS = (4.0, 4.0, 3.0, 2.7, 1.7, 1.8, 0.3)
 
 
 def add_iiwa(
-    spec: mujoco.MjSpec, prefix: str, base_pos: np.ndarray, base_quat: np.ndarray,
-    tool_length: float = 0.06, kp: float = 20000.0,
+    spec: mujoco.MjSpec,
+    prefix: str,
+    base_pos: np.ndarray,
+    base_quat: np.ndarray,
+    tool_length: float = 0.06,
+    kp: float = 20000.0,
 ) -> tuple[list[str], str, str]:
     """Add one arm; returns (joint names, tool body name, tool site name)."""
     parent = spec.worldbody.add_body()

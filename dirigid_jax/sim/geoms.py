@@ -32,8 +32,10 @@ def _quat_from_matrix(rot: np.ndarray) -> np.ndarray:
 
 
 def add_obstacle_geom(
-    body: mujoco.MjsBody, prim: ob.Sphere | ob.Plane | ob.Box | ob.Capsule | ob.Cylinder,
-    name: str, rgba: tuple[float, float, float, float] = (0.6, 0.6, 0.65, 1.0),
+    body: mujoco.MjsBody,
+    prim: ob.Sphere | ob.Plane | ob.Box | ob.Capsule | ob.Cylinder,
+    name: str,
+    rgba: tuple[float, float, float, float] = (0.6, 0.6, 0.65, 1.0),
     friction: float = 0.5,
 ) -> mujoco.MjsGeom:
     """Add the MuJoCo geom of one primitive to ``body`` (normally the world body)."""
@@ -72,8 +74,9 @@ def add_obstacle_geom(
     return g
 
 
-def table(top_center: tuple[float, float, float], half_x: float, half_y: float,
-          thickness: float = 0.05) -> ob.Box:
+def table(
+    top_center: tuple[float, float, float], half_x: float, half_y: float, thickness: float = 0.05
+) -> ob.Box:
     """A table as a box whose top face is at ``top_center``."""
     c = np.asarray(top_center, dtype=float) - np.array([0.0, 0.0, thickness / 2])
     return ob.Box(c, [half_x, half_y, thickness / 2])

@@ -16,7 +16,10 @@ import numpy as np
 
 
 def capsule_rope_xml(
-    num_links: int = 29, link_length: float = 0.02, radius: float = 0.01, mass: float = 0.05,
+    num_links: int = 29,
+    link_length: float = 0.02,
+    radius: float = 0.01,
+    mass: float = 0.05,
     height: float = 0.6,
 ) -> str:
     """MJCF of the chain, built as nested bodies along +x from a root at ``height``."""
@@ -34,7 +37,9 @@ def capsule_rope_xml(
     return (
         '<mujoco model="capsule_rope"><option timestep="0.002" integrator="implicitfast"/>'
         '<worldbody><geom name="floor" type="plane" size="2 2 0.1" conaffinity="1"/>'
-        f'<body name="root" pos="0 0 {height}">' + "".join(opened) + "".join(closed)
+        f'<body name="root" pos="0 0 {height}">'
+        + "".join(opened)
+        + "".join(closed)
         + "</body></worldbody></mujoco>"
     )
 

@@ -36,7 +36,7 @@ def renderer_backend(model: Any) -> str:
             r = _try_mujoco(model, 32, 32)
             r.close()
             _BACKEND = f"mujoco-{os.environ.get('MUJOCO_GL', 'default')}"
-        except Exception:  # noqa: BLE001 - any GL failure means: fall back
+        except Exception:
             _BACKEND = "matplotlib"
     return _BACKEND
 
@@ -44,8 +44,13 @@ def renderer_backend(model: Any) -> str:
 class FrameRecorder:
     """Collects frames of a scene (one per call) with whichever backend works."""
 
-    def __init__(self, scene: Any, width: int = 480, height: int = 360,
-                 camera: dict[str, float] | None = None) -> None:
+    def __init__(
+        self,
+        scene: Any,
+        width: int = 480,
+        height: int = 360,
+        camera: dict[str, float] | None = None,
+    ) -> None:
         self.scene = scene
         self.width, self.height = width, height
         self.frames: list[np.ndarray] = []
@@ -97,7 +102,7 @@ def _matplotlib_frame(scene: Any, width: int, height: int) -> np.ndarray:
     for f, k in ((ax.set_xlim, 0), (ax.set_ylim, 1), (ax.set_zlim, 2)):
         f(c[k] - 0.5, c[k] + 0.5)
     fig.canvas.draw()
-    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()  # type: ignore[attr-defined]
     plt.close(fig)
     return img
 
@@ -121,5 +126,5 @@ def save_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: int = 30) -> P
     p.parent.mkdir(parents=True, exist_ok=True)
     with imageio.get_writer(p, fps=fps, codec="libx264", macro_block_size=8) as w:
         for f in frames:
-            w.append_data(np.asarray(f, dtype=np.uint8))
+            w.append_data(np.asarray(f, dtype=np.uint8))  # type: ignore[attr-defined]
     return p

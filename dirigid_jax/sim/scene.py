@@ -163,7 +163,9 @@ class Scene:
 
     def _build(self, gp: np.ndarray, arm_bases: np.ndarray | None) -> None:
         spec = mujoco.MjSpec.from_string(_flexcomp_xml(self.spec_object))
-        for name, p in zip(spec.flexes[0].vertbody, self.spec_object.initial_positions(), strict=True):
+        for name, p in zip(
+            spec.flexes[0].vertbody, self.spec_object.initial_positions(), strict=True
+        ):
             spec.body(name).pos = p
         for k, prim in enumerate(self.obstacles):
             add_obstacle_geom(spec.worldbody, prim, f"obstacle{k}")
@@ -175,7 +177,9 @@ class Scene:
         self._tool_sites: list[str] = []
         for g in range(self.num_grippers):
             if self.arms:
-                base = arm_bases[g] if arm_bases is not None else gp[g] + np.array([0.0, -0.55, -0.45])
+                base = (
+                    arm_bases[g] if arm_bases is not None else gp[g] + np.array([0.0, -0.55, -0.45])
+                )
                 joints, tool, site = add_iiwa(spec, f"arm{g}_", base, np.array([1.0, 0, 0, 0]))
                 self._arm_joints.append(joints)
                 self._tool_sites.append(site)
@@ -212,12 +216,17 @@ class Scene:
         # drag is applied as a generalised force before every physics step).
         vb = self.model.flex_vertbodyid
         free = [b for b in vb if self.model.body_mocapid[b] < 0 and self.model.body_dofnum[b] == 3]
-        self._vertex_dofs = np.concatenate(
-            [self.model.body_dofadr[b] + np.arange(3) for b in free]
-        ) if free else np.zeros(0, dtype=int)
+        self._vertex_dofs = (
+            np.concatenate([self.model.body_dofadr[b] + np.arange(3) for b in free])
+            if free
+            else np.zeros(0, dtype=int)
+        )
         self._drag = self.spec_object.drag * self.spec_object.mass / self.num_points
         self._gripper_body_ids = np.array(
-            [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, n) for n in self._gripper_bodies]
+            [
+                mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, n)
+                for n in self._gripper_bodies
+            ]
         )
         self._mocap_ids = np.array([self.model.body_mocapid[b] for b in self._gripper_body_ids])
         if self.arms:
@@ -228,12 +237,31 @@ class Scene:
         m = spec.compile()
         self._home_q = []
         for g in range(self.num_grippers):
-            qadr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in self._arm_joints[g]])
-            dadr = np.array([m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in self._arm_joints[g]])
+            qadr = np.array(
+                [
+                    m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
+                    for j in self._arm_joints[g]
+                ]
+            )
+            dadr = np.array(
+                [
+                    m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
+                    for j in self._arm_joints[g]
+                ]
+            )
             lim = np.deg2rad([170, 120, 170, 120, 170, 120, 175])
             home = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 0.9, 0.0])
-            tr = ArmTracker(m, qadr, dadr, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self._tool_sites[g]),
-                            -lim, lim, home, damping=1e-2, null_gain=0.05)
+            tr = ArmTracker(
+                m,
+                qadr,
+                dadr,
+                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self._tool_sites[g]),
+                -lim,
+                lim,
+                home,
+                damping=1e-2,
+                null_gain=0.05,
+            )
             q = home.copy()
             for _ in range(200):
                 q, _ = tr.solve(q, gp[g], rot0, iterations=1)
@@ -267,11 +295,23 @@ class Scene:
         self._trackers = []
         self._qadr = []
         for g in range(self.num_grippers):
-            qadr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in self._arm_joints[g]])
-            dadr = np.array([m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in self._arm_joints[g]])
+            qadr = np.array(
+                [
+                    m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
+                    for j in self._arm_joints[g]
+                ]
+            )
+            dadr = np.array(
+                [
+                    m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
+                    for j in self._arm_joints[g]
+                ]
+            )
             lim = np.deg2rad([170, 120, 170, 120, 170, 120, 175])
             site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self._tool_sites[g])
-            self._trackers.append(ArmTracker(m, qadr, dadr, site, -lim, lim, self._home_q[g].copy()))
+            self._trackers.append(
+                ArmTracker(m, qadr, dadr, site, -lim, lim, self._home_q[g].copy())
+            )
             self._qadr.append(qadr)
         self._lead = -m.actuator_biasprm[:, 2] / m.actuator_gainprm[:, 0]
 
@@ -308,7 +348,10 @@ class Scene:
             n2 = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, c.geom2) or "flex"
             contacts.append((n1, n2, float(c.dist)))
         return Observation(
-            points=d.flexvert_xpos.copy(), gripper_pos=pos, gripper_rot=rot, time=float(d.time),
+            points=d.flexvert_xpos.copy(),
+            gripper_pos=pos,
+            gripper_rot=rot,
+            time=float(d.time),
             contacts=contacts,
         )
 
@@ -330,7 +373,9 @@ class Scene:
         return out
 
     def load_state(self, state: dict[str, Any]) -> None:
-        mujoco.mj_setState(self.model, self.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_setState(
+            self.model, self.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION
+        )
         if self.arms:
             self._q_cmd = [q.copy() for q in state["q_cmd"]]
         mujoco.mj_forward(self.model, self.data)
@@ -359,7 +404,7 @@ class Scene:
     def step(self, twist: Any) -> Observation:
         """Execute twist (G, 6) = [v world, omega gripper frame] for one control step dt."""
         t = self._check_twist(twist)
-        m, d = self.model, self.data
+        d = self.data
         h = PHYSICS_DT
         if self.arms:
             self._step_arms(t)
@@ -376,7 +421,7 @@ class Scene:
         return self.observe()
 
     def _step_arms(self, t: np.ndarray) -> None:
-        m, d = self.model, self.data
+        d = self.data
         targets = []
         for g, tr in enumerate(self._trackers):
             x, r = tr.fk(self._q_cmd[g])
@@ -410,7 +455,13 @@ class Scene:
         err = 0.0
         for g in range(self.num_grippers):
             held = np.flatnonzero(self.grasp[g])
-            want = o.gripper_pos[g] + (o.gripper_rot[g] @ self._initial_gripper_rot[g].T
-                                       @ (self.initial_positions[held] - self._initial_gripper_pos[g]).T).T
+            want = (
+                o.gripper_pos[g]
+                + (
+                    o.gripper_rot[g]
+                    @ self._initial_gripper_rot[g].T
+                    @ (self.initial_positions[held] - self._initial_gripper_pos[g]).T
+                ).T
+            )
             err = max(err, float(np.linalg.norm(o.points[held] - want, axis=1).max()))
         return err

@@ -31,10 +31,12 @@ def _rope(n: int, z: float, y: float = 0.0) -> ObjectSpec:
     return ObjectSpec("rope", (n, 1), (length, 0.01), (-length / 2, y, z), mass=0.05, radius=0.01)
 
 
-def _cloth(nx: int, ny: int, sx: float, sy: float, z: float, y0: float = 0.0,
-           hang: bool = False) -> ObjectSpec:
-    return ObjectSpec("cloth", (nx, ny), (sx, sy), (-sx / 2, y0, z), mass=0.1, radius=0.005,
-                      hang=hang)
+def _cloth(
+    nx: int, ny: int, sx: float, sy: float, z: float, y0: float = 0.0, hang: bool = False
+) -> ObjectSpec:
+    return ObjectSpec(
+        "cloth", (nx, ny), (sx, sy), (-sx / 2, y0, z), mass=0.1, radius=0.005, hang=hang
+    )
 
 
 def _rope_ends(spec: ObjectSpec) -> np.ndarray:
@@ -75,8 +77,15 @@ def cloth_passing_single_pole(arms: bool = False, resolution: float = 1.0) -> Sc
         ob.Cylinder([0.0, 0.35, 0.35], [0, 0, 1], 0.04, 0.35),
         table((0.0, 0.0, 0.0), 0.6, 0.7),
     )
-    return Scene("cloth-passing-single-pole", obj, _cloth_corners(obj), CLOTH_GRASP_RADIUS,
-                 obstacles, 1.1667, arms=arms)
+    return Scene(
+        "cloth-passing-single-pole",
+        obj,
+        _cloth_corners(obj),
+        CLOTH_GRASP_RADIUS,
+        obstacles,
+        1.1667,
+        arms=arms,
+    )
 
 
 def cloth_covering_two_cylinders(arms: bool = False, resolution: float = 0.5) -> Scene:
@@ -87,8 +96,15 @@ def cloth_covering_two_cylinders(arms: bool = False, resolution: float = 0.5) ->
         ob.Cylinder([0.0, 0.25, 0.15], [0, 0, 1], 0.1, 0.15),
         ob.Cylinder([0.0, 0.25, 0.35], [1, 0, 0], 0.035, 0.4),
     )
-    return Scene("cloth-covering-two-cylinders", obj, _cloth_corners(obj), CLOTH_GRASP_RADIUS,
-                 obstacles, 1.25, arms=arms)
+    return Scene(
+        "cloth-covering-two-cylinders",
+        obj,
+        _cloth_corners(obj),
+        CLOTH_GRASP_RADIUS,
+        obstacles,
+        1.25,
+        arms=arms,
+    )
 
 
 def rope_accuracy(arms: bool = False, resolution: float = 1.0) -> Scene:
@@ -102,8 +118,9 @@ def cloth_accuracy(arms: bool = False, resolution: float = 1.0) -> Scene:
     nx, ny = max(2, round(30 * resolution)), max(2, round(50 * resolution))
     obj = _cloth(nx, ny, 0.3, 0.5, 0.0055, y0=-0.25)
     obstacles = (table((0.0, 0.0, 0.0), 0.6, 0.7),)
-    return Scene("cloth-accuracy", obj, _cloth_corners(obj), CLOTH_GRASP_RADIUS, obstacles,
-                 1.1667, arms=arms)
+    return Scene(
+        "cloth-accuracy", obj, _cloth_corners(obj), CLOTH_GRASP_RADIUS, obstacles, 1.1667, arms=arms
+    )
 
 
 _BUILDERS: dict[str, Callable[..., Scene]] = {

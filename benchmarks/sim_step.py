@@ -1,0 +1,113 @@
+"""Ground-truth cost: median ms per 0.01 s control step (= one prediction of the truth) per scene.
+
+    python benchmarks/sim_step.py --out FILE.json [--quick] [--mjx-batch 4096]
+
+Every scene of DESIGN §7, free grippers and iiwa-style arms, C MuJoCo with flex. With
+``--mjx-batch N`` also the MJX capsule-chain rope (29 links): N copies stepped together, against
+C MuJoCo stepping the same chain one copy at a time. The paper's Bullet figures are stored
+alongside (0.686 ms rope, 19.29 ms cloth of 1500 nodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _timing
+
+from dirigid_jax.sim import SCENE_NAMES, make_scene
+
+PAPER_BULLET_MS = {"rope": 0.686, "cloth_1500_nodes": 19.29}
+
+
+def time_scene(name: str, arms: bool, steps: int) -> dict:
+    scene = make_scene(name, arms=arms)
+    times = []
+    for k in range(steps):
+        t = np.zeros((scene.num_grippers, 6))
+        t[:, 1] = 0.1 * np.cos(0.02 * k)
+        t[:, 5] = 0.2 * np.sin(0.01 * k)
+        t0 = time.perf_counter()
+        scene.step(t)
+        times.append(time.perf_counter() - t0)
+    return {
+        "scene": name,
+        "arms": arms,
+        "points": scene.num_points,
+        "physics_steps_per_control_step": scene.substeps,
+        "ms_per_control_step": float(np.median(times) * 1e3),
+    }
+
+
+def time_mjx(batch: int, steps: int) -> dict:
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    import jax
+    import mujoco
+
+    from dirigid_jax.sim import mjx_rope
+
+    m = mjx_rope.capsule_rope_model(29)
+    d = mujoco.MjData(m)
+    t0 = time.perf_counter()
+    for _ in range(500):
+        mujoco.mj_step(m, d)
+    c_ms = (time.perf_counter() - t0) / 500 * 1e3
+    with jax.numpy_rank_promotion("allow"):
+        run, d0 = mjx_rope.mjx_batched_stepper(m, batch, steps)
+        t0 = time.perf_counter()
+        out = run(d0)
+        jax.block_until_ready(out.qpos)
+        compile_s = time.perf_counter() - t0
+        t_run = _timing.median_seconds(lambda: run(d0).qpos, 3, warmup=0)
+    per_step = t_run / steps
+    return {
+        "model": "capsule-chain rope, 29 links, ball joints",
+        "batch": batch,
+        "mjx_ms_per_batched_step": per_step * 1e3,
+        "mjx_us_per_copy_step": per_step / batch * 1e6,
+        "c_mujoco_ms_per_step": c_ms,
+        "speedup_vs_c_serial": (c_ms * 1e-3 * batch) / per_step,
+        "compile_s": compile_s,
+        "backend": jax.default_backend(),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--mjx-batch", type=int, default=0)
+    ap.add_argument("--no-flex", action="store_true", help="skip the flex scenes (MJX only)")
+    args = ap.parse_args(argv)
+    steps = 20 if args.quick else 100
+    cases = []
+    if not args.no_flex:
+        for name in SCENE_NAMES:
+            for arms in (False, True):
+                row = time_scene(name, arms, steps)
+                cases.append(row)
+                print(
+                    f"{name:30s} arms={arms!s:5s} P={row['points']:4d} "
+                    f"{row['ms_per_control_step']:8.2f} ms / control step"
+                )
+    payload = {
+        "benchmark": "sim_step",
+        "machine": _timing.machine(),
+        "cases": cases,
+        "paper_bullet_ms": PAPER_BULLET_MS,
+    }
+    if args.mjx_batch:
+        payload["mjx"] = time_mjx(args.mjx_batch, 50)
+        print(payload["mjx"])
+    _timing.write_json(args.out, payload)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
