@@ -5,6 +5,14 @@ float64 yourself (``jax.config.update("jax_enable_x64", True)``) when you need i
 """
 
 from dirigid_jax import obstacles
+from dirigid_jax.constraints import ConstraintSet, ConstraintSettings, build_constraints
+from dirigid_jax.controllers import (
+    BenchmarkController,
+    BenchmarkSettings,
+    ControlInfo,
+    NewController,
+    OptimizerSettings,
+)
 from dirigid_jax.geometry import (
     GraspGeometry,
     StretchingPairs,
@@ -33,15 +41,26 @@ from dirigid_jax.models import (
     predict_velocities,
 )
 from dirigid_jax.obstacles import project_onto_obstacles
+from dirigid_jax.projection import ProjectionResult, Status, project
 
 __all__ = [
+    "BenchmarkController",
+    "BenchmarkSettings",
+    "ConstraintSet",
+    "ConstraintSettings",
+    "ControlInfo",
     "DeformableObject",
     "DiminishingRigidity",
     "DirectionalRigidity",
     "GraspGeometry",
+    "NewController",
     "ObjectState",
+    "OptimizerSettings",
+    "ProjectionResult",
+    "Status",
     "StretchingPairs",
     "batch_predict",
+    "build_constraints",
     "cloth_edges",
     "cloth_rest_positions",
     "diminishing_rigidity_jacobian",
@@ -54,6 +73,7 @@ __all__ = [
     "obstacles",
     "predict",
     "predict_velocities",
+    "project",
     "project_onto_obstacles",
     "rope_edges",
     "rope_rest_positions",
