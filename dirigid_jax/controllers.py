@@ -26,7 +26,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from dirigid_jax import _checks
 from dirigid_jax._math import safe_norm, safe_normalize
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import (
@@ -258,16 +257,27 @@ def optimize(
     return x, info
 
 
-def _check_motion(obj: DeformableObject, desired: Any, weights: Any) -> tuple[Array, Array]:
-    dims = {"P": obj.num_points}
-    pd = _checks.array("desired_velocity", desired, ("P", 3), dims)
+def _check_motion(obj: DeformableObject, desired: Any, weights: Any) -> tuple[Any, Any]:
+    """Validate desired velocities (P, 3) and weights (P,) on the host (no eager JAX ops)."""
+    num_p = obj.num_points
+    pd = _host_array("desired_velocity", desired, (num_p, 3), "(P, 3)")
     if weights is None:
-        w = jnp.ones(obj.num_points, pd.dtype)
-    else:
-        w = _checks.array("weights", weights, ("P",), dims)
-        if bool(jnp.any(w < 0)):
-            raise ValueError("weights: expected non-negative per-point weights")
+        return pd, np.ones(num_p, dtype=pd.dtype)
+    w = _host_array("weights", weights, (num_p,), "(P,)")
+    if np.any(w < 0):
+        raise ValueError("weights: expected non-negative per-point weights")
     return pd, w
+
+
+def _host_array(name: str, x: Any, shape: tuple[int, ...], sym: str) -> np.ndarray:
+    a = np.asarray(x)
+    if not np.issubdtype(a.dtype, np.floating):
+        a = a.astype(float)
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {sym} = {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected finite values, found NaN or inf")
+    return a
 
 
 class NewController:
@@ -349,9 +359,9 @@ class NewController:
         pd, w = _check_motion(self.obj, desired_velocity, weights)
         n = 6 * self.obj.num_grippers
         if warm_start is None:
-            x0 = jnp.zeros(n, pd.dtype)
+            x0 = np.zeros(n, pd.dtype)
         else:
-            x0 = _checks.array("warm_start", jnp.reshape(jnp.asarray(warm_start), (-1,)), (n,))
+            x0 = _host_array("warm_start", np.reshape(np.asarray(warm_start), (-1,)), (n,), "(6G,)")
         return self._run(self.params, self.obj, state, pd, w, x0)
 
 
