@@ -111,7 +111,7 @@ class ClarabelProjector:
     """Persistent Clarabel solvers, one per cone structure, updated in place between calls."""
 
     def __init__(self, tol: float = 1e-14, max_iter: int = 100) -> None:
-        self._solvers: dict[tuple[int, ...], tuple[Any, np.ndarray, np.ndarray]] = {}
+        self._solvers: dict[tuple[int, ...], tuple[Any, tuple[Any, ...]]] = {}
         self._lock = threading.Lock()
         self._settings = clarabel.DefaultSettings()
         self._settings.verbose = False
@@ -156,23 +156,21 @@ class ClarabelProjector:
         # A half-space that excludes the whole ball: C is empty (cheap exact test).
         if a.shape[0] and np.any(b < -np.linalg.norm(a, axis=1) * float(radius)):
             return np.zeros(n), int(Status.INFEASIBLE), 0
-        amat, bb, q, cones, key = _problem(x0, float(radius), a, b, cg, cu, float(cone_cos))
+        key = (n, a.shape[0], *map(int, cg))
+        raw = (float(radius), a, b, cu, float(cone_cos))
         with self._lock:
             cached = self._solvers.get(key)
-            if (
-                cached is not None
-                and np.array_equal(cached[1], amat.data)
-                and np.array_equal(cached[2], bb)
-            ):
-                # Same constraints (the usual case inside one controller call): only q changes.
+            if cached is not None and _same(cached[1], raw):
+                # Same constraints (every projection of one controller call): only q changes.
                 solver = cached[0]
-                solver.update(q=q)
+                solver.update(q=-x0)
             else:
                 # New constraints: a fresh solver. Updating A and b in place (Clarabel 0.11)
-                # converged to solutions 1e-6 off the true projection, updating q alone did not.
+                # converged to solutions 1e-6 off the true projection; updating q alone did not.
+                amat, bb, q, cones, _ = _problem(x0, float(radius), a, b, cg, cu, float(cone_cos))
                 p = scipy.sparse.identity(n, format="csc")
                 solver = clarabel.DefaultSolver(p, q, amat, bb, cones, self._settings)
-                self._solvers[key] = (solver, amat.data.copy(), bb.copy())
+                self._solvers[key] = (solver, (raw[0], a.copy(), b.copy(), cu.copy(), raw[4]))
             sol = solver.solve()
             self.solves += 1
         status = str(sol.status)
@@ -184,6 +182,17 @@ class ClarabelProjector:
         if status in ("MaxIterations", "MaxTime"):
             return np.zeros(n), int(Status.NOT_CONVERGED), int(sol.iterations)
         return np.zeros(n), int(Status.SOLVER_ERROR), int(sol.iterations)
+
+
+def _same(old: tuple[Any, ...], new: tuple[Any, ...]) -> bool:
+    return (
+        old[0] == new[0]
+        and old[4] == new[4]
+        and all(
+            x.shape == y.shape and np.array_equal(x, y)
+            for x, y in zip(old[1:4], new[1:4], strict=True)
+        )
+    )
 
 
 DEFAULT_PROJECTOR = ClarabelProjector()
