@@ -117,21 +117,17 @@ Model: TypeAlias = DirectionalRigidity | DiminishingRigidity
 # ----------------------------------------------------------------------------------------------
 
 
-def directional_terms(
+def _gripper_terms(
     params: DirectionalRigidity,
-    geometry: GraspGeometry,
-    points: Float[Array, "P 3"],
-    twist: Float[Array, "G 6"],
-) -> tuple[Float[Array, "P G"], Float[Array, "P G"], Float[Array, "P G"]]:
-    """alpha (Eq. 8, motion reducing tension), beta (slackness), w_r (rotation) per point/gripper."""
-    rho = geometry.rho
-    d = points[geometry.closest] - points[:, None, :]  # (P, G, 3): p_c(i,g) - p_i
-    v = twist[:, :3]  # (G, 3)
+    rho: Float[Array, " P"],
+    d: Float[Array, "P 3"],
+    v: Float[Array, "3"],
+) -> tuple[Float[Array, " P"], Float[Array, " P"], Float[Array, " P"]]:
+    """alpha, beta, w_r of every point for one gripper (d = p_c(i,g) - p_i, v = v_g)."""
     nd = safe_norm(d)
-    nv = safe_norm(v)[None, :]
+    nv = safe_norm(v)
     valid = (nd > DIRECTION_EPS) & (nv > DIRECTION_EPS)
-    dv = jnp.einsum("pgk,gk->pg", d, v)
-    cos = jnp.where(valid, dv / jnp.where(valid, nd * nv, 1.0), 1.0)
+    cos = jnp.where(valid, (d @ v) / jnp.where(valid, nd * nv, 1.0), 1.0)
     alpha = jnp.exp(params.k_g * rho * (cos - 1.0))
     held = rho < HELD_DISTANCE
     tau = jnp.minimum(nd / jnp.where(held, 1.0, rho), 1.0)
@@ -142,31 +138,56 @@ def directional_terms(
     return alpha, beta, w_r
 
 
-def _rotational_velocity(state: ObjectState, twist: Float[Array, "G 6"]) -> Float[Array, "P G 3"]:
-    """(R_g omega_g) x (p_i - x_g): the rigid rotational velocity each gripper imparts."""
-    omega_world = jnp.einsum("gij,gj->gi", state.gripper_rot, twist[:, 3:])
-    r = state.points[:, None, :] - state.gripper_pos[None, :, :]
-    return jnp.cross(jnp.broadcast_to(omega_world[None], r.shape), r)
+def directional_terms(
+    params: DirectionalRigidity,
+    geometry: GraspGeometry,
+    points: Float[Array, "P 3"],
+    twist: Float[Array, "G 6"],
+) -> tuple[Float[Array, "P G"], Float[Array, "P G"], Float[Array, "P G"]]:
+    """alpha (Eq. 8, motion reducing tension), beta (slackness), w_r (rotation) per point/gripper."""
+    cols = [
+        _gripper_terms(
+            params, geometry.rho[:, g], points[geometry.closest[:, g]] - points, twist[g, :3]
+        )
+        for g in range(twist.shape[0])
+    ]
+    return tuple(jnp.stack([c[k] for c in cols], axis=1) for k in range(3))  # type: ignore[return-value]
+
+
+def _rotational_velocity(
+    state: ObjectState, twist: Float[Array, "G 6"], g: int
+) -> Float[Array, "P 3"]:
+    """(R_g omega_g) x (p_i - x_g): the rigid rotational velocity gripper g imparts."""
+    omega_world = state.gripper_rot[g] @ twist[g, 3:]
+    r = state.points - state.gripper_pos[g][None, :]
+    return jnp.cross(omega_world[None, :], r)
 
 
 def point_velocities(
     params: Model, obj: DeformableObject, state: ObjectState, twist: Float[Array, "G 6"]
 ) -> Float[Array, "P 3"]:
-    """Model point velocities J(q, qdot, P) qdot without obstacles (no validation)."""
-    v = twist[:, :3]
-    rot = _rotational_velocity(state, twist)
-    rho = obj.geometry.rho
-    if isinstance(params, DirectionalRigidity):
-        alpha, beta, w_r = directional_terms(params, obj.geometry, state.points, twist)
-        theta = obj.geometry.theta
-        trans = (theta * alpha * beta)[..., None] * v[None, :, :]
-        return jnp.sum(trans + (theta * w_r)[..., None] * rot, axis=1)
-    if isinstance(params, DiminishingRigidity):
-        wt = jnp.exp(-params.k_trans * rho)
-        wr = jnp.exp(-params.k_rot * rho)
-        return jnp.sum(wt[..., None] * v[None, :, :] + wr[..., None] * rot, axis=1)
+    """Model point velocities J(q, qdot, P) qdot without obstacles (no validation).
+
+    Written gripper by gripper on (P,)-shaped arrays: under ``vmap`` over candidate twists this
+    keeps the point axis innermost, 3-10x faster on the CPU than a (P, G, 3) layout (measured).
+    """
     _check_model(params)
-    raise AssertionError("unreachable")
+    geo = obj.geometry
+    p = state.points
+    out = jnp.zeros_like(p)
+    for g in range(twist.shape[0]):
+        v = twist[g, :3]
+        rho = geo.rho[:, g]
+        rot = _rotational_velocity(state, twist, g)
+        if isinstance(params, DirectionalRigidity):
+            alpha, beta, w_r = _gripper_terms(params, rho, p[geo.closest[:, g]] - p, v)
+            theta = geo.theta[:, g]
+            out = out + (theta * alpha * beta)[:, None] * v[None, :] + (theta * w_r)[:, None] * rot
+        else:
+            wt = jnp.exp(-params.k_trans * rho)
+            wr = jnp.exp(-params.k_rot * rho)
+            out = out + wt[:, None] * v[None, :] + wr[:, None] * rot
+    return out
 
 
 def predict_velocities(
