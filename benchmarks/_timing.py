@@ -15,6 +15,13 @@ import numpy as np
 
 def median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 3, inner: int = 1) -> float:
     """Median wall time of ``fn()`` (blocked on its output), ``inner`` calls per sample."""
+    return float(np.median(sample_seconds(fn, repeats, warmup, inner)))
+
+
+def sample_seconds(
+    fn: Callable[[], Any], repeats: int, warmup: int = 3, inner: int = 1
+) -> np.ndarray:
+    """Per-call wall times of ``repeats`` samples (each the mean of ``inner`` blocked calls)."""
     for _ in range(warmup):
         jax.block_until_ready(fn())
     samples = []
@@ -24,7 +31,7 @@ def median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 3, inner: 
             out = fn()
         jax.block_until_ready(out)
         samples.append((time.perf_counter() - t0) / inner)
-    return float(np.median(samples))
+    return np.asarray(samples)
 
 
 def machine() -> dict[str, Any]:

@@ -119,9 +119,12 @@ def main(argv=None) -> int:
             assert out.dtype == dtype, (out.dtype, dtype)
             ref = numpy_predict(pts, pos, rot, closest, rho, theta, twist)
             err = float(np.abs(np.asarray(out) - ref).max())
-            single = _timing.median_seconds(
-                lambda: dj.predict(params, obj, state, tw_j), reps, inner=20
+            singles = _timing.sample_seconds(
+                lambda: dj.predict(params, obj, state, tw_j), reps, inner=5
             )
+            single = float(np.median(singles))
+            raw = jax.jit(dj.predict_velocities)  # the same call without the Python-side checks
+            raws = _timing.sample_seconds(lambda: raw(params, obj, state, tw_j), reps, inner=5)
             batch = _timing.median_seconds(
                 lambda: dj.batch_predict(params, obj, state, tws_j), max(5, reps // 5)
             )
@@ -135,6 +138,9 @@ def main(argv=None) -> int:
                 "grippers": g,
                 "dtype": dtype.name,
                 "single_us": single * 1e6,
+                "single_us_p10": float(np.percentile(singles, 10)) * 1e6,
+                "jit_only_us": float(np.median(raws)) * 1e6,
+                "jit_only_us_p10": float(np.percentile(raws, 10)) * 1e6,
                 "batch_us_per_candidate": batch * 1e6 / args.batch,
                 "numpy_us": npy * 1e6,
                 "numpy_over_single": npy / single,
@@ -149,7 +155,8 @@ def main(argv=None) -> int:
                 row["candidates_per_second"] = args.gpu_candidates / t_big
             cases.append(row)
             print(
-                f"{kind:5s} P={npts:5d} G={g} {dtype.name:7s} single {single * 1e6:8.1f} us  "
+                f"{kind:5s} P={npts:5d} G={g} {dtype.name:7s} single {single * 1e6:8.1f} us "
+                f"(p10 {row['single_us_p10']:6.1f}, jit-only {row['jit_only_us']:6.1f})  "
                 f"batch {batch * 1e6 / args.batch:8.3f} us/cand  numpy {npy * 1e6:8.1f} us"
                 + (f"  {row['candidates_per_second']:.3g} cand/s" if args.gpu_candidates else "")
             )

@@ -117,17 +117,12 @@ Model: TypeAlias = DirectionalRigidity | DiminishingRigidity
 # ----------------------------------------------------------------------------------------------
 
 
-def _gripper_terms(
-    params: DirectionalRigidity,
-    rho: Float[Array, " P"],
-    d: Float[Array, "P 3"],
-    v: Float[Array, "3"],
-) -> tuple[Float[Array, " P"], Float[Array, " P"], Float[Array, " P"]]:
-    """alpha, beta, w_r of every point for one gripper (d = p_c(i,g) - p_i, v = v_g)."""
-    nd = safe_norm(d)
-    nv = safe_norm(v)
+def _weights(
+    params: DirectionalRigidity, rho: Array, nd: Array, nv: Array, dv: Array
+) -> tuple[Array, Array, Array]:
+    """alpha, beta, w_r (elementwise, any shape) from rho, |d|, |v| and d . v (DESIGN §4)."""
     valid = (nd > DIRECTION_EPS) & (nv > DIRECTION_EPS)
-    cos = jnp.where(valid, (d @ v) / jnp.where(valid, nd * nv, 1.0), 1.0)
+    cos = jnp.where(valid, dv / jnp.where(valid, nd * nv, 1.0), 1.0)
     alpha = jnp.exp(params.k_g * rho * (cos - 1.0))
     held = rho < HELD_DISTANCE
     tau = jnp.minimum(nd / jnp.where(held, 1.0, rho), 1.0)
@@ -145,42 +140,52 @@ def directional_terms(
     twist: Float[Array, "G 6"],
 ) -> tuple[Float[Array, "P G"], Float[Array, "P G"], Float[Array, "P G"]]:
     """alpha (Eq. 8, motion reducing tension), beta (slackness), w_r (rotation) per point/gripper."""
-    cols = [
-        _gripper_terms(
-            params, geometry.rho[:, g], points[geometry.closest[:, g]] - points, twist[g, :3]
-        )
-        for g in range(twist.shape[0])
-    ]
-    return tuple(jnp.stack([c[k] for c in cols], axis=1) for k in range(3))  # type: ignore[return-value]
+    d = points[geometry.closest] - points[:, None, :]  # (P, G, 3): p_c(i,g) - p_i
+    v = twist[:, :3]
+    dv = jnp.einsum("pgk,gk->pg", d, v)
+    return _weights(params, geometry.rho, safe_norm(d), safe_norm(v)[None, :], dv)
 
 
-def _rotational_velocity(
-    state: ObjectState, twist: Float[Array, "G 6"], g: int
-) -> Float[Array, "P 3"]:
-    """(R_g omega_g) x (p_i - x_g): the rigid rotational velocity gripper g imparts."""
-    omega_world = state.gripper_rot[g] @ twist[g, 3:]
-    r = state.points - state.gripper_pos[g][None, :]
-    return jnp.cross(omega_world[None, :], r)
+def _rotational_velocity(state: ObjectState, twist: Float[Array, "G 6"]) -> Float[Array, "P G 3"]:
+    """(R_g omega_g) x (p_i - x_g): the rigid rotational velocity each gripper imparts."""
+    omega_world = jnp.einsum("gij,gj->gi", state.gripper_rot, twist[:, 3:])
+    r = state.points[:, None, :] - state.gripper_pos[None, :, :]
+    return jnp.cross(jnp.broadcast_to(omega_world[None], r.shape), r)
 
 
-def point_velocities(
-    params: Model, obj: DeformableObject, state: ObjectState, twist: Float[Array, "G 6"]
-) -> Float[Array, "P 3"]:
-    """Model point velocities J(q, qdot, P) qdot without obstacles (no validation).
+def _fused_velocities(
+    params: Model, obj: DeformableObject, state: ObjectState, twist: Array
+) -> Array:
+    """All grippers at once on (P, G) arrays: fewest kernels, lowest latency for one twist."""
+    v = twist[:, :3]
+    rot = _rotational_velocity(state, twist)
+    rho = obj.geometry.rho
+    if isinstance(params, DirectionalRigidity):
+        alpha, beta, w_r = directional_terms(params, obj.geometry, state.points, twist)
+        theta = obj.geometry.theta
+        trans = (theta * alpha * beta)[..., None] * v[None, :, :]
+        return jnp.sum(trans + (theta * w_r)[..., None] * rot, axis=1)
+    wt = jnp.exp(-params.k_trans * rho)
+    wr = jnp.exp(-params.k_rot * rho)
+    return jnp.sum(wt[..., None] * v[None, :, :] + wr[..., None] * rot, axis=1)
 
-    Written gripper by gripper on (P,)-shaped arrays: under ``vmap`` over candidate twists this
-    keeps the point axis innermost, 3-10x faster on the CPU than a (P, G, 3) layout (measured).
-    """
-    _check_model(params)
+
+def _per_gripper_velocities(
+    params: Model, obj: DeformableObject, state: ObjectState, twist: Array
+) -> Array:
+    """Gripper by gripper on (P,) arrays: under a ``vmap`` over candidate twists the point axis
+    stays innermost, 3-10x faster batches on the CPU than the (P, G, 3) layout (measured)."""
     geo = obj.geometry
     p = state.points
     out = jnp.zeros_like(p)
     for g in range(twist.shape[0]):
         v = twist[g, :3]
         rho = geo.rho[:, g]
-        rot = _rotational_velocity(state, twist, g)
+        omega_world = state.gripper_rot[g] @ twist[g, 3:]
+        rot = jnp.cross(omega_world[None, :], p - state.gripper_pos[g][None, :])
         if isinstance(params, DirectionalRigidity):
-            alpha, beta, w_r = _gripper_terms(params, rho, p[geo.closest[:, g]] - p, v)
+            d = p[geo.closest[:, g]] - p
+            alpha, beta, w_r = _weights(params, rho, safe_norm(d), safe_norm(v), d @ v)
             theta = geo.theta[:, g]
             out = out + (theta * alpha * beta)[:, None] * v[None, :] + (theta * w_r)[:, None] * rot
         else:
@@ -190,6 +195,26 @@ def point_velocities(
     return out
 
 
+def point_velocities(
+    params: Model,
+    obj: DeformableObject,
+    state: ObjectState,
+    twist: Float[Array, "G 6"],
+    layout: str = "fused",
+) -> Float[Array, "P 3"]:
+    """Model point velocities J(q, qdot, P) qdot without obstacles (no validation).
+
+    ``layout`` only changes how the same formulas are laid out for XLA: ``"fused"`` (one twist,
+    lowest latency) or ``"per_gripper"`` (the layout :func:`batch_predict` maps over candidates).
+    """
+    _check_model(params)
+    if layout == "fused":
+        return _fused_velocities(params, obj, state, twist)
+    if layout == "per_gripper":
+        return _per_gripper_velocities(params, obj, state, twist)
+    raise ValueError(f"layout: expected 'fused' or 'per_gripper', got {layout!r}")
+
+
 def predict_velocities(
     params: Model,
     obj: DeformableObject,
@@ -197,31 +222,52 @@ def predict_velocities(
     twist: Float[Array, "G 6"],
     obstacles: Any = None,
     dt: Any = 0.01,
+    layout: str = "fused",
 ) -> Float[Array, "P 3"]:
     """phi(q, qdot, P, O): model velocities followed by the Eq. 9 obstacle projection (pure)."""
-    pdot = point_velocities(params, obj, state, twist)
+    pdot = point_velocities(params, obj, state, twist, layout)
     if as_primitives(obstacles):
         pdot = project_velocities(state.points, pdot, obstacles, dt)
     return pdot
 
 
-def _checked(params, obj, state, twist, obstacles, dt):  # type: ignore[no-untyped-def]
-    # The finiteness check of the twist rides along in the same compiled call, so validation
-    # costs no extra dispatch: the caller raises if ``ok`` is False.
-    return predict_velocities(params, obj, state, twist, obstacles, dt), jnp.all(
-        jnp.isfinite(twist)
-    )
+def _with_check(fn: Any) -> Any:
+    """For JAX-array twists: the finiteness check rides along in the same compiled call (no extra
+    dispatch, one scalar back); host (NumPy) twists are checked with NumPy before the call."""
+
+    def run(params, obj, state, twist, obstacles, dt):  # type: ignore[no-untyped-def]
+        return fn(params, obj, state, twist, obstacles, dt), jnp.all(jnp.isfinite(twist))
+
+    return jax.jit(run)
 
 
-_predict_jit = jax.jit(_checked)
-_batch_predict_jit = jax.jit(jax.vmap(_checked, in_axes=(None, None, None, 0, None, None)))
+def _batched(params, obj, state, twists, obstacles, dt):  # type: ignore[no-untyped-def]
+    one = lambda t: predict_velocities(params, obj, state, t, obstacles, dt, "per_gripper")  # noqa: E731
+    return jax.vmap(one)(twists)
+
+
+_predict_jit = jax.jit(predict_velocities)
+_predict_checked_jit = _with_check(predict_velocities)
+_batch_predict_jit = jax.jit(_batched)
+_batch_predict_checked_jit = _with_check(_batched)
+
+
+def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any:
+    if isinstance(t, np.ndarray):
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"{name}: expected finite values, found NaN or inf")
+        return plain(args[0], args[1], args[2], t, *args[3:])
+    out, ok = checked(args[0], args[1], args[2], t, *args[3:])
+    if not bool(ok):
+        raise ValueError(f"{name}: expected finite values, found NaN or inf")
+    return out
 
 
 def _twist(name: str, twist: Any, num_grippers: int, batch: bool = False) -> Any:
     lead = 1 if batch else 0
-    t = twist if hasattr(twist, "shape") else jnp.asarray(twist)
+    t = twist if hasattr(twist, "shape") else np.asarray(twist)
     if tuple(t.shape[lead:]) == (6 * num_grippers,):
-        t = jnp.reshape(t, (*t.shape[:lead], num_grippers, 6))
+        t = t.reshape((*t.shape[:lead], num_grippers, 6))
     want = ("N",) * lead + (num_grippers, 6)
     if len(t.shape) != len(want) or tuple(t.shape[lead:]) != (num_grippers, 6):
         raise ValueError(
@@ -278,10 +324,9 @@ def predict(
     _check_state(obj, state)
     t = _twist("twist", twist, obj.num_grippers)
     as_primitives(obstacles)
-    out, ok = _predict_jit(params, obj, state, t, obstacles, _dt(dt))
-    if not bool(ok):
-        raise ValueError("twist: expected finite values, found NaN or inf")
-    return out
+    return _run_checked(
+        "twist", _predict_jit, _predict_checked_jit, t, params, obj, state, obstacles, _dt(dt)
+    )
 
 
 def batch_predict(
@@ -297,10 +342,17 @@ def batch_predict(
     _check_state(obj, state)
     t = _twist("twists", twists, obj.num_grippers, batch=True)
     as_primitives(obstacles)
-    out, ok = _batch_predict_jit(params, obj, state, t, obstacles, _dt(dt))
-    if not bool(jnp.all(ok)):
-        raise ValueError("twists: expected finite values, found NaN or inf")
-    return out
+    return _run_checked(
+        "twists",
+        _batch_predict_jit,
+        _batch_predict_checked_jit,
+        t,
+        params,
+        obj,
+        state,
+        obstacles,
+        _dt(dt),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
