@@ -69,8 +69,8 @@ def _problem(
     cone_g: np.ndarray,
     cone_u: np.ndarray,
     cone_cos: float,
-) -> tuple[scipy.sparse.csc_matrix, np.ndarray, np.ndarray, list[Any], tuple[int, ...]]:
-    """Clarabel data (A with a fixed sparsity pattern, b, q, cones) and the structure key."""
+) -> tuple[scipy.sparse.csc_matrix, np.ndarray, np.ndarray, list[Any]]:
+    """Clarabel data: A (explicit sparsity pattern), b, q and the cones."""
     n = x0.shape[0]
     h = a.shape[0]
     m = cone_g.shape[0]
@@ -103,8 +103,7 @@ def _problem(
         cones.append(clarabel.NonnegativeConeT(h))
     cones.append(clarabel.SecondOrderConeT(n + 1))
     cones.extend(clarabel.SecondOrderConeT(4) for _ in range(m))
-    key = (n, h, *map(int, cone_g))
-    return amat, bb, -x0, cones, key
+    return amat, bb, -x0, cones
 
 
 class ClarabelProjector:
@@ -167,7 +166,7 @@ class ClarabelProjector:
             else:
                 # New constraints: a fresh solver. Updating A and b in place (Clarabel 0.11)
                 # converged to solutions 1e-6 off the true projection; updating q alone did not.
-                amat, bb, q, cones, _ = _problem(x0, float(radius), a, b, cg, cu, float(cone_cos))
+                amat, bb, q, cones = _problem(x0, float(radius), a, b, cg, cu, float(cone_cos))
                 p = scipy.sparse.identity(n, format="csc")
                 solver = clarabel.DefaultSolver(p, q, amat, bb, cones, self._settings)
                 self._solvers[key] = (solver, (raw[0], a.copy(), b.copy(), cu.copy(), raw[4]))

@@ -211,7 +211,6 @@ class Scene:
             self.rest_positions[ev[:, 0]] - self.rest_positions[ev[:, 1]], axis=1
         )
         self.data = mujoco.MjData(self.model)
-        self._flex_id = 0
         # Slide dofs of the free vertices (flex vertex bodies may not carry joint damping, so the
         # drag is applied as a generalised force before every physics step).
         vb = self.model.flex_vertbodyid
