@@ -189,3 +189,21 @@ def test_distance_and_normal_of_union():
     d, n = ob.distance_and_normal(obs, jnp.array([0.3, 0.0, 0.0]))
     assert abs(float(d) - 0.2) < 1e-12
     np.testing.assert_allclose(n, [1, 0, 0], atol=1e-12)
+
+
+def test_zero_length_capsule_is_a_sphere_with_finite_gradients():
+    c = np.array([0.1, -0.2, 0.3])
+    cap = ob.Capsule(c, c, 0.05)
+    sph = ob.Sphere(c, 0.05)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        x = jnp.asarray(c + rng.uniform(-0.3, 0.3, 3))
+        assert abs(float(cap.sdf(x)) - float(sph.sdf(x))) < 1e-12
+        delta = jnp.asarray(c - np.asarray(x)) * 2.0
+        (h1, t1), (h2, t2) = cap.ray_entry(x, delta), sph.ray_entry(x, delta)
+        assert bool(h1) == bool(h2)
+        if bool(h1):
+            assert abs(float(t1) - float(t2)) < 1e-12
+    pts = jnp.asarray(c + 0.1 * rng.standard_normal((4, 3)))
+    g = jax.jacrev(lambda v: ob.project_velocities(pts, v, cap, 0.1))(jnp.ones((4, 3)))
+    assert bool(jnp.all(jnp.isfinite(g)))
