@@ -5,7 +5,8 @@ Two backends behind :func:`project`:
 * ``"clarabel"``: Clarabel's direct API (an SOCP with one non-negative cone for the collision
   half-spaces, one second-order cone for the velocity ball, one per stretching cone). A
   :class:`ClarabelProjector` keeps a persistent solver per cone structure; while the constraints
-  stay the same (every projection of one controller call) it only updates ``q``. It runs on the host; inside ``jit`` it is reached through
+  stay the same (every projection of one controller call) it only updates ``q``. Its
+  interior-point answer is refined by :func:`polish` (Newton steps on the active set's KKT system). It runs on the host; inside ``jit`` it is reached through
   :func:`jax.pure_callback` (:func:`project_clarabel_in_jit`) -- the documented jit boundary.
 * ``"jax"``: Dykstra's alternating projections onto the ball, the half-spaces and the cones, a
   bounded number of sweeps, entirely in ``jit``. If it does not reach the tolerance it reports
@@ -175,12 +176,111 @@ class ClarabelProjector:
         status = str(sol.status)
         x = np.asarray(sol.x, dtype=float)
         if status in ("Solved", "AlmostSolved"):
+            x = polish(x0, x, float(radius), a, b, cg, cu, float(cone_cos))
             return x, int(Status.SOLVED), int(sol.iterations)
         if "Infeasible" in status and "Dual" not in status:
             return np.zeros(n), int(Status.INFEASIBLE), int(sol.iterations)
         if status in ("MaxIterations", "MaxTime"):
             return np.zeros(n), int(Status.NOT_CONVERGED), int(sol.iterations)
         return np.zeros(n), int(Status.SOLVER_ERROR), int(sol.iterations)
+
+
+def _constraint_terms(
+    x: np.ndarray,
+    radius: float,
+    a: np.ndarray,
+    b: np.ndarray,
+    cg: np.ndarray,
+    cu: np.ndarray,
+    cos: float,
+) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray | None]]:
+    """Values g_k(x) (<= 0 feasible), gradients and Hessians (None = 0) of every constraint."""
+    n = x.shape[0]
+    vals, grads, hess = [], [], []
+    nx = float(np.linalg.norm(x))
+    vals.append(nx - radius)
+    xh = x / nx if nx > 0 else np.zeros(n)
+    grads.append(xh)
+    hess.append((np.eye(n) - np.outer(xh, xh)) / nx if nx > 0 else None)
+    for h in range(a.shape[0]):
+        vals.append(float(a[h] @ x - b[h]))
+        grads.append(a[h])
+        hess.append(None)
+    for k in range(cg.shape[0]):
+        sl = slice(6 * int(cg[k]), 6 * int(cg[k]) + 3)
+        v = x[sl]
+        nv = float(np.linalg.norm(v))
+        vals.append(cos * nv - float(cu[k] @ v))
+        g = np.zeros(n)
+        hk = np.zeros((n, n))
+        if nv > 0:
+            vh = v / nv
+            g[sl] = cos * vh - cu[k]
+            hk[sl, sl] = cos * (np.eye(3) - np.outer(vh, vh)) / nv
+        else:
+            g[sl] = -cu[k]
+        grads.append(g)
+        hess.append(hk)
+    return np.asarray(vals), grads, hess
+
+
+def polish(
+    x0: np.ndarray,
+    x: np.ndarray,
+    radius: float,
+    a: np.ndarray,
+    b: np.ndarray,
+    cg: np.ndarray,
+    cu: np.ndarray,
+    cos: float,
+    iterations: int = 6,
+) -> np.ndarray:
+    """Refine an interior-point projection with Newton steps on the KKT system of its active set.
+
+    Clarabel stops 1e-7 to 5e-6 (measured) short of the exact nearest point; a few Newton steps on
+    ``x - x0 + sum lambda_k grad g_k = 0, g_k = 0 (k active)`` reach machine precision. The
+    polished point is kept only if it is feasible, its multipliers are non-negative and it is no
+    farther from x0; otherwise (apex of a cone, degenerate active set) the input is returned.
+    """
+    n = x.shape[0]
+    vals, grads, _ = _constraint_terms(x, radius, a, b, cg, cu, cos)
+    active = np.flatnonzero(vals > -1e-6 * max(radius, 1.0))
+    if active.size == 0 or active.size >= n:
+        return x
+    for k in active:
+        if k > a.shape[0]:  # a cone: its Hessian is singular at the apex
+            v = x[6 * int(cg[k - 1 - a.shape[0]]) : 6 * int(cg[k - 1 - a.shape[0]]) + 3]
+            if np.linalg.norm(v) < 1e-8:
+                return x
+    jac = np.stack([grads[k] for k in active])
+    lam, *_ = np.linalg.lstsq(jac.T, -(x - x0), rcond=None)
+    y = x.copy()
+    try:
+        for _ in range(iterations):
+            vals, grads, hess = _constraint_terms(y, radius, a, b, cg, cu, cos)
+            jac = np.stack([grads[k] for k in active])
+            hmat = np.eye(n)
+            for w, k in zip(lam, active, strict=True):
+                if hess[k] is not None:
+                    hmat = hmat + w * hess[k]
+            kkt = np.block([[hmat, jac.T], [jac, np.zeros((active.size, active.size))]])
+            rhs = -np.concatenate([y - x0 + jac.T @ lam, vals[active]])
+            step = np.linalg.solve(kkt, rhs)
+            y = y + step[:n]
+            lam = lam + step[n:]
+            if np.abs(step).max() < 1e-15:
+                break
+    except np.linalg.LinAlgError:
+        return x
+    vals, _, _ = _constraint_terms(y, radius, a, b, cg, cu, cos)
+    ok = (
+        np.all(np.isfinite(y))
+        and vals.max() <= 1e-13
+        and lam.min() >= -1e-12
+        and np.linalg.norm(y - x0) <= np.linalg.norm(x - x0) + 1e-12
+        and np.linalg.norm(y - x) < 1e-3 * max(radius, 1.0)
+    )
+    return y if ok else x
 
 
 def _same(old: tuple[Any, ...], new: tuple[Any, ...]) -> bool:

@@ -20,12 +20,13 @@ from tests import reference as ref
 # Every returned command must lie in C within this (velocity units); the projections are solved
 # to 1e-9 (Dykstra) and 1e-10 (Clarabel), so this leaves two orders of margin.
 COMMAND_TOL = 1e-7
-# Agreement of the two backends with each other (Dykstra stops only at exact fixed points;
-# Clarabel's interior point is within ~5e-7 of them, measured).
+# Agreement of the two backends with each other and with the cvxpy + Clarabel oracle. Ours: Dykstra
+# stops at exact fixed points, the Clarabel backend is Newton-polished (measured within 2.3e-8 of
+# them over 120 random sets). The oracle is the epigraph SOCP (min t s.t. |x - x0| <= t) solved to
+# 1e-12: within 4.4e-7 of the exact answers on these 30 sets (1.1e-6 on 2 of 60 further seeds;
+# the QP form of the same oracle stalled at 3e-6).
 BACKEND_TOL = 1e-6
-# The cvxpy + Clarabel oracle (its own canonicalisation, solved to 1e-14) was measured up to
-# 3e-6 away from exact Dykstra fixed points on these problems: it cannot certify better than this.
-REFERENCE_TOL = 1e-5
+REFERENCE_TOL = 1e-6
 
 P = 15
 REST_POS = dj.rope_rest_positions(P, 0.02)
@@ -105,9 +106,10 @@ def _random_set(rng, n_grippers=2, cones=True, offset=0.05):
 
 
 def _cvxpy_projection(x0, c: ConstraintSet):
-    """Reference: cvxpy + Clarabel with explicit second-order cones, solved to 1e-14."""
+    """Reference: cvxpy + Clarabel, epigraph form with explicit second-order cones."""
     n = x0.shape[0]
     x = cp.Variable(n)
+    t = cp.Variable()
     cons = [cp.SOC(cp.Constant(float(c.radius)), x)]
     a = np.asarray(c.halfspace_normal)
     b = np.asarray(c.halfspace_offset)
@@ -116,18 +118,18 @@ def _cvxpy_projection(x0, c: ConstraintSet):
         for m, g in enumerate(np.asarray(c.cone_gripper)):
             v = x[6 * g : 6 * g + 3]
             cons.append(cp.SOC(np.asarray(c.cone_axis)[m] @ v, c.cone_cos * v))
-    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(x - x0)), cons)
+    prob = cp.Problem(cp.Minimize(t), [*cons, cp.SOC(t, x - x0)])
     prob.solve(
         solver=cp.CLARABEL,
-        tol_gap_abs=1e-14,
-        tol_gap_rel=1e-14,
-        tol_feas=1e-14,
+        tol_gap_abs=1e-12,
+        tol_gap_rel=1e-12,
+        tol_feas=1e-12,
         tol_ktratio=1e-12,
         static_regularization_constant=1e-12,
         iterative_refinement_reltol=1e-15,
         iterative_refinement_abstol=1e-15,
     )
-    return prob.status, (None if x.value is None else x.value), cons
+    return prob.status, (None if x.value is None else x.value), cons, float(t.value)
 
 
 def _multiplier(con):
@@ -140,7 +142,7 @@ def test_projection_backends_match_cvxpy_and_kkt(seed):
     rng = np.random.default_rng(seed)
     c = _random_set(rng, cones=seed % 3 != 0)
     x0 = rng.standard_normal(12) * rng.choice([0.05, 0.3, 1.0])
-    status, x_ref, cons = _cvxpy_projection(x0, c)
+    status, x_ref, cons, dist = _cvxpy_projection(x0, c)
     # "optimal_inaccurate" is cvxpy's name for Clarabel's AlmostSolved at these tight tolerances.
     assert status in ("optimal", "optimal_inaccurate")
     results = {b: project(x0, c, backend=b) for b in ("clarabel", "jax")}
@@ -151,7 +153,8 @@ def test_projection_backends_match_cvxpy_and_kkt(seed):
         np.testing.assert_allclose(x, x_ref, atol=REFERENCE_TOL)
         assert float(max_violation(jnp.asarray(x), c)) <= 1e-8
         # KKT with the reference multipliers: stationarity and complementary slackness.
-        lam = [_multiplier(k) for k in cons]
+        # Epigraph multipliers mu relate to the QP's by lambda = mu * |x - x0| (= t at optimum).
+        lam = [dist * _multiplier(k) for k in cons]
         grad = x - x0
         grad = grad + lam[0] * x / max(np.linalg.norm(x), 1e-300)
         comp = [lam[0] * (np.linalg.norm(x) - float(c.radius))]
