@@ -307,7 +307,9 @@ class NewController:
         self.settings = settings or ConstraintSettings()
         self.optimizer = optimizer or OptimizerSettings()
         self.backend = backend
-        self.projector = ClarabelProjector()
+        # Inside the loop a projection only has to be feasible (the interior point guarantees it)
+        # and near-optimal; the Newton polish would cost ~0.2 ms per projection for 1e-6 in x.
+        self.projector = ClarabelProjector(polish=False)
         self._run = jax.jit(self._step)
 
     def _step(

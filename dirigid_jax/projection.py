@@ -110,7 +110,9 @@ def _problem(
 class ClarabelProjector:
     """Persistent Clarabel solvers, one per cone structure, updated in place between calls."""
 
-    def __init__(self, tol: float = 1e-14, max_iter: int = 100) -> None:
+    def __init__(self, tol: float = 1e-14, max_iter: int = 100, polish: bool = True) -> None:
+        # ``polish``: Newton-refine every solution (exact to ~1e-8 instead of ~5e-6; ~0.2 ms more).
+        self.polish = polish
         self._solvers: dict[tuple[int, ...], tuple[Any, tuple[Any, ...]]] = {}
         self._lock = threading.Lock()
         self._settings = clarabel.DefaultSettings()
@@ -176,7 +178,8 @@ class ClarabelProjector:
         status = str(sol.status)
         x = np.asarray(sol.x, dtype=float)
         if status in ("Solved", "AlmostSolved"):
-            x = polish(x0, x, float(radius), a, b, cg, cu, float(cone_cos))
+            if self.polish:
+                x = polish(x0, x, float(radius), a, b, cg, cu, float(cone_cos))
             return x, int(Status.SOLVED), int(sol.iterations)
         if "Infeasible" in status and "Dual" not in status:
             return np.zeros(n), int(Status.INFEASIBLE), int(sol.iterations)
