@@ -123,6 +123,24 @@ class ArmTracker:
     def __post_init__(self) -> None:
         self.scratch = mujoco.MjData(self.model)
 
+    @classmethod
+    def for_arm(
+        cls, model: mujoco.MjModel, joints: list[str], site: str, home: np.ndarray, **kwargs: float
+    ) -> ArmTracker:
+        """A tracker for the arm whose joints and tool site are named (limits: iiwa 14)."""
+        ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
+        lim = np.deg2rad(IIWA14_LIMITS_DEG)
+        return cls(
+            model,
+            np.array([model.jnt_qposadr[i] for i in ids]),
+            np.array([model.jnt_dofadr[i] for i in ids]),
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site),
+            -lim,
+            lim,
+            np.asarray(home, dtype=float).copy(),
+            **kwargs,
+        )
+
     def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = self.scratch
         d.qpos[self.qpos_adr] = q

@@ -236,30 +236,9 @@ class Scene:
         m = spec.compile()
         self._home_q = []
         for g in range(self.num_grippers):
-            qadr = np.array(
-                [
-                    m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
-                    for j in self._arm_joints[g]
-                ]
-            )
-            dadr = np.array(
-                [
-                    m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
-                    for j in self._arm_joints[g]
-                ]
-            )
-            lim = np.deg2rad([170, 120, 170, 120, 170, 120, 175])
             home = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 0.9, 0.0])
-            tr = ArmTracker(
-                m,
-                qadr,
-                dadr,
-                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self._tool_sites[g]),
-                -lim,
-                lim,
-                home,
-                damping=1e-2,
-                null_gain=0.05,
+            tr = ArmTracker.for_arm(
+                m, self._arm_joints[g], self._tool_sites[g], home, damping=1e-2, null_gain=0.05
             )
             q = home.copy()
             for _ in range(200):
@@ -291,27 +270,11 @@ class Scene:
 
     def _setup_trackers(self) -> None:
         m = self.model
-        self._trackers = []
-        self._qadr = []
-        for g in range(self.num_grippers):
-            qadr = np.array(
-                [
-                    m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
-                    for j in self._arm_joints[g]
-                ]
-            )
-            dadr = np.array(
-                [
-                    m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
-                    for j in self._arm_joints[g]
-                ]
-            )
-            lim = np.deg2rad([170, 120, 170, 120, 170, 120, 175])
-            site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self._tool_sites[g])
-            self._trackers.append(
-                ArmTracker(m, qadr, dadr, site, -lim, lim, self._home_q[g].copy())
-            )
-            self._qadr.append(qadr)
+        self._trackers = [
+            ArmTracker.for_arm(m, self._arm_joints[g], self._tool_sites[g], self._home_q[g])
+            for g in range(self.num_grippers)
+        ]
+        self._qadr = [tr.qpos_adr for tr in self._trackers]
         self._lead = -m.actuator_biasprm[:, 2] / m.actuator_gainprm[:, 0]
 
     # -- state -------------------------------------------------------------------------------
