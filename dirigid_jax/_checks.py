@@ -151,3 +151,22 @@ def rest_distances(name: str, x: Any, dims: dict[str, int]) -> jnp.ndarray:
         if np.any(np.abs(np.diag(rn)) > 0):
             raise ValueError(f"{name}: expected a zero diagonal")
     return r
+
+
+def setting(
+    name: str, value: Any, minimum: float, *, strict: bool = False, below: float | None = None
+) -> float:
+    """A static float setting: finite, >= minimum (> when ``strict``), < ``below`` if given."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}: expected a number, got {value!r}") from err
+    ok = np.isfinite(v) and (v > minimum if strict else v >= minimum)
+    if below is not None:
+        ok = ok and v < below
+    if not ok:
+        rng = f"{'>' if strict else '>='} {minimum}" + (
+            f" and < {below}" if below is not None else ""
+        )
+        raise ValueError(f"{name}: expected a finite number {rng}, got {value}")
+    return v

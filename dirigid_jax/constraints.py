@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from dirigid_jax import _checks
 from dirigid_jax._math import safe_norm
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.geometry import StretchingPairs, stretch_ratio_core, stretching_avoidance_vectors
@@ -35,20 +36,11 @@ class ConstraintSettings:
     s_s: float = static_field(default=0.4)  # cone: cos angle(v_g, u_g^k) >= s_s
 
     def __post_init__(self) -> None:
-        for name in ("dt", "dq_max", "l_c", "gamma_s", "s_s"):
-            v = getattr(self, name)
-            if isinstance(v, (int, float)) and not (v == v and abs(v) != float("inf")):
-                raise ValueError(f"{name}: expected a finite number, got {v}")
-        if isinstance(self.dt, (int, float)) and not self.dt > 0:
-            raise ValueError(f"dt: expected a number > 0, got {self.dt}")
-        if isinstance(self.dq_max, (int, float)) and not self.dq_max > 0:
-            raise ValueError(f"dq_max: expected a number > 0, got {self.dq_max}")
-        if isinstance(self.l_c, (int, float)) and self.l_c < 0:
-            raise ValueError(f"l_c: expected a number >= 0, got {self.l_c}")
-        if isinstance(self.gamma_s, (int, float)) and not self.gamma_s >= 1.0:
-            raise ValueError(f"gamma_s: expected a ratio >= 1, got {self.gamma_s}")
-        if isinstance(self.s_s, (int, float)) and not 0.0 <= self.s_s < 1.0:
-            raise ValueError(f"s_s: expected a cosine in [0, 1), got {self.s_s}")
+        _checks.setting("dt", self.dt, 0.0, strict=True)
+        _checks.setting("dq_max", self.dq_max, 0.0, strict=True)
+        _checks.setting("l_c", self.l_c, 0.0)
+        _checks.setting("gamma_s", self.gamma_s, 1.0)
+        _checks.setting("s_s", self.s_s, 0.0, below=1.0)
 
     @property
     def radius(self) -> float:

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from dirigid_jax import _checks
 from dirigid_jax._math import safe_norm, safe_normalize
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import (
@@ -383,12 +384,11 @@ class BenchmarkSettings:
     correction_gain: float = static_field(default=0.5)
 
     def __post_init__(self) -> None:
-        if isinstance(self.dt, (int, float)) and not self.dt > 0:
-            raise ValueError(f"dt: expected a number > 0, got {self.dt}")
-        if isinstance(self.dq_max, (int, float)) and not self.dq_max > 0:
-            raise ValueError(f"dq_max: expected a number > 0, got {self.dq_max}")
-        if isinstance(self.damping, (int, float)) and self.damping < 0:
-            raise ValueError(f"damping: expected a number >= 0, got {self.damping}")
+        _checks.setting("dt", self.dt, 0.0, strict=True)
+        _checks.setting("dq_max", self.dq_max, 0.0, strict=True)
+        _checks.setting("gamma_s", self.gamma_s, 1.0)
+        _checks.setting("damping", self.damping, 0.0)
+        _checks.setting("beta_c", self.beta_c, 0.0)
 
 
 @pytree_dataclass
