@@ -42,7 +42,7 @@ from dirigid_jax.models import (
     DiminishingRigidity,
     DirectionalRigidity,
     ObjectState,
-    _rotation_columns,
+    diminishing_jacobian_of,
     predict_velocities,
 )
 from dirigid_jax.obstacles import as_primitives, distance_and_normal
@@ -444,15 +444,7 @@ def benchmark_control(
         state.points, edges, rest_lengths, settings.gamma_s, settings.correction_gain
     )
     pd = combine_with_correction(desired, corr / settings.dt)
-    rho = obj.geometry.rho
-    wt = jnp.exp(-params.k_trans * rho)
-    wr = jnp.exp(-params.k_rot * rho)
-    eye = jnp.eye(3, dtype=pd.dtype)
-    blocks = jnp.concatenate(
-        [wt[..., None, None] * eye[None, None], wr[..., None, None] * _rotation_columns(state)],
-        axis=-1,
-    )
-    jac = jnp.transpose(blocks, (0, 2, 1, 3)).reshape(-1, 6 * num_g)
+    jac = diminishing_jacobian_of(params, obj, state)
     wv = jnp.repeat(weights, 3)
     jtw = jac.T * wv[None, :]
     lhs = jtw @ jac + settings.damping * jnp.eye(6 * num_g, dtype=pd.dtype)

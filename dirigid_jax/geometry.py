@@ -99,6 +99,12 @@ def euclidean_rest_distances(rest_positions: Any) -> np.ndarray:
     return np.sqrt(np.maximum(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1), 0.0))
 
 
+def _edge_graph(x: np.ndarray, e: np.ndarray) -> scipy.sparse.csr_matrix:
+    """Sparse graph of the rest mesh, edges weighted by their rest length."""
+    w = np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1)
+    return scipy.sparse.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(len(x), len(x))).tocsr()
+
+
 def mesh_rest_distances(rest_positions: Any, edges: Any) -> np.ndarray:
     """(P, P) geodesic rest distances: shortest paths along the rest mesh's edges."""
     x = np.asarray(rest_positions, dtype=float)
@@ -109,9 +115,7 @@ def mesh_rest_distances(rest_positions: Any, edges: Any) -> np.ndarray:
         raise ValueError(f"edges: expected an integer array of shape (E, 2), got {e.shape}")
     if e.size and (e.min() < 0 or e.max() >= len(x)):
         raise ValueError(f"edges: indices must lie in [0, {len(x)})")
-    w = np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1)
-    graph = scipy.sparse.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(len(x), len(x))).tocsr()
-    dist = scipy.sparse.csgraph.shortest_path(graph, method="D", directed=False)
+    dist = scipy.sparse.csgraph.shortest_path(_edge_graph(x, e), method="D", directed=False)
     if not np.all(np.isfinite(dist)):
         raise ValueError("edges: the rest mesh is not connected (some geodesic distances are inf)")
     return dist
@@ -276,11 +280,8 @@ def stretching_pairs(
         edge_length = float(pos.min()) if pos.size else 0.0
     predecessors = None
     if edges is not None:
-        e = np.asarray(edges)
-        w = np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1)
-        graph = scipy.sparse.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(num_p, num_p)).tocsr()
         _, predecessors = scipy.sparse.csgraph.shortest_path(
-            graph, method="D", directed=False, return_predecessors=True
+            _edge_graph(x, np.asarray(edges)), method="D", directed=False, return_predecessors=True
         )
     rows: list[tuple[int, int, int, int]] = []
     for a in range(num_g):

@@ -398,15 +398,22 @@ def _directional_jacobian(
     )
 
 
+def diminishing_jacobian_of(
+    params: DiminishingRigidity, obj: DeformableObject, state: ObjectState
+) -> Float[Array, "3P 6G"]:
+    """The (3P, 6G) diminishing-rigidity Jacobian from the pytrees (pure, no validation)."""
+    wt = jnp.exp(-params.k_trans * obj.geometry.rho)
+    wr = jnp.exp(-params.k_rot * obj.geometry.rho)
+    return _assemble(wt, wr[..., None, None] * _rotation_columns(state))
+
+
 @jax.jit
 def _diminishing_jacobian(
     points: Array, rest: Array, grasp: Array, pos: Array, rot: Array, k_t: Array, k_rot: Array
 ) -> Array:
-    geo = grasp_geometry(rest, grasp)
+    obj = DeformableObject(rest_distances=rest, grasp=grasp, geometry=grasp_geometry(rest, grasp))
     state = ObjectState(points=points, gripper_pos=pos, gripper_rot=rot)
-    wt = jnp.exp(-k_t * geo.rho)
-    wr = jnp.exp(-k_rot * geo.rho)
-    return _assemble(wt, wr[..., None, None] * _rotation_columns(state))
+    return diminishing_jacobian_of(DiminishingRigidity(k_trans=k_t, k_rot=k_rot), obj, state)
 
 
 def _raw_inputs(

@@ -62,15 +62,11 @@ def _cylinder_side_entry(
     """Entry through the curved side of {|x_perp| <= r, s_min <= s <= s_max}, m = p - origin."""
     m_perp = m - jnp.dot(m, axis) * axis
     d_perp = delta - jnp.dot(delta, axis) * axis
-    hit, t = _sphere_entry_2d(m_perp, d_perp, radius)
+    # Same algebra as the sphere, on the components perpendicular to the axis.
+    hit, t = _sphere_entry(m_perp, d_perp, radius)
     s = jnp.dot(m + t * delta, axis)
     hit = hit & (s >= s_min) & (s <= s_max)
     return hit, jnp.where(hit, t, 1.0)
-
-
-def _sphere_entry_2d(m: Vec3, delta: Vec3, radius: Scalar) -> tuple[Bool[Array, ""], Scalar]:
-    # Same algebra as the sphere; the vectors are already projected onto the plane.
-    return _sphere_entry(m, delta, radius)
 
 
 def _as3(name: str, x: Any) -> Any:
