@@ -1,8 +1,14 @@
 """Validation at the Python boundary: clear ``ValueError`` messages naming the argument.
 
-Shapes are static and always checked, also under ``jit``. Values (finite, ranges, rotations) are
-checked only when the argument is concrete: inside a traced function they cannot be inspected
-without a host round trip, so the public entry points check them before entering ``jit``.
+Policy (documented in ``docs/conventions.md``):
+
+* Shapes are static and always checked, also under ``jit`` and ``vmap``.
+* Values (finite, ranges, rotations, symmetry) are checked when the argument is *concrete*: a
+  NumPy/Python value or a JAX array outside any trace. Inside ``jit``/``vmap``/``grad`` the value
+  checks step aside (a tracer cannot be inspected without a host round trip); the public entry
+  points check before they enter their jitted core.
+* Nothing here ever runs an eager JAX operation on a host value: checks use NumPy, so the
+  validated call path costs microseconds.
 """
 
 from __future__ import annotations
@@ -15,9 +21,24 @@ import numpy as np
 
 from dirigid_jax._pytree import is_concrete
 
+__all__ = [
+    "ROTATION_TOLERANCE",
+    "SYMMETRY_TOLERANCE",
+    "array",
+    "boolean",
+    "grasp",
+    "integer_setting",
+    "rest_distances",
+    "rotations",
+    "scalar",
+    "setting",
+]
+
 # A rotation matrix read from a simulator or a file carries rounding of about 1e-7 in float32;
 # accept deviations from orthonormality up to this much.
 ROTATION_TOLERANCE = 1e-4
+# Rest distances must be symmetric to this relative tolerance (float32 rounding is ~1e-7).
+SYMMETRY_TOLERANCE = 1e-6
 
 Dim = int | str
 
@@ -32,29 +53,42 @@ def _fmt(spec: Sequence[Dim], dims: dict[str, int]) -> str:
     return sym
 
 
+def _host(x: Any) -> np.ndarray | None:
+    """The value of ``x`` as NumPy if it is concrete, else None (tracers)."""
+    if not is_concrete(x):
+        return None
+    return np.asarray(x)
+
+
 def array(
     name: str,
     x: Any,
     spec: Sequence[Dim],
     dims: dict[str, int] | None = None,
     *,
-    dtype: Any = None,
     finite: bool = True,
-) -> jnp.ndarray:
-    """Convert ``x`` to a JAX array and check its shape against ``spec``.
+    values: bool = True,
+    convert: bool = True,
+) -> Any:
+    """Check the shape of ``x`` against ``spec`` and (if concrete) that it is finite.
 
     ``spec`` holds ints (fixed sizes) and names (sizes bound on first use in ``dims`` and then
-    required to agree across arguments).
+    required to agree across arguments). Returns a JAX array (or, with ``convert=False``, the
+    input as NumPy/JAX without copying). Integer and boolean input becomes floating point.
+    ``values=False`` skips the value checks (shape only).
     """
-    if x is None:
-        raise ValueError(f"{name}: expected an array of shape {_fmt(spec, dims or {})}, got None")
     if dims is None:
         dims = {}
-    if not hasattr(x, "shape"):
+    if x is None:
+        raise ValueError(f"{name}: expected an array of shape {_fmt(spec, dims)}, got None")
+    if not hasattr(x, "shape") or not hasattr(x, "dtype"):
         try:
-            x = np.asarray(x)
-        except Exception as err:  # pragma: no cover - exotic inputs
-            raise ValueError(f"{name}: expected an array, got {type(x).__name__}") from err
+            x = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"{name}: expected a numeric array of shape {_fmt(spec, dims)}, "
+                f"got {type(x).__name__}"
+            ) from None
     shape = tuple(x.shape)
     if len(shape) != len(spec):
         raise ValueError(
@@ -76,31 +110,41 @@ def array(
         raise ValueError(
             f"{name}: expected a non-empty array of shape {_fmt(spec, dims)}, got {shape}"
         )
-    if dtype is None:
-        if isinstance(x, np.ndarray) and not np.issubdtype(x.dtype, np.floating):
-            x = x.astype(float)
-        out = jnp.asarray(x)
-        if not jnp.issubdtype(out.dtype, jnp.floating):
-            out = out.astype(float)
-    else:
-        out = jnp.asarray(x, dtype=dtype)
-    if finite and is_concrete(x) and jnp.issubdtype(out.dtype, jnp.floating):
-        # NumPy on the concrete value: never staged into a surrounding trace.
-        ok = np.all(np.isfinite(np.asarray(x, dtype=float)))
-        if not bool(ok):
+    kind = np.dtype(x.dtype).kind
+    if kind not in "fiub":
+        raise ValueError(f"{name}: expected a real numeric array, got dtype {x.dtype}")
+    if kind != "f":
+        x = x.astype(float) if isinstance(x, np.ndarray) else jnp.asarray(x, dtype=float)
+    if finite and values:
+        host = _host(x)
+        if host is not None and not np.all(np.isfinite(host)):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
-    return out
+    return jnp.asarray(x) if convert else x
 
 
-def scalar(name: str, x: Any, *, minimum: float | None = 0.0, strict: bool = False) -> jnp.ndarray:
-    """A float scalar, checked to be finite and >= ``minimum`` (> when ``strict``) if concrete."""
-    out = jnp.asarray(x)
-    if out.shape != ():
-        raise ValueError(f"{name}: expected a scalar, got shape {out.shape}")
-    if not jnp.issubdtype(out.dtype, jnp.floating):
-        out = out.astype(float)
-    if is_concrete(x):
-        v = float(np.asarray(x, dtype=float))
+def scalar(
+    name: str,
+    x: Any,
+    *,
+    minimum: float | None = 0.0,
+    strict: bool = False,
+    convert: bool = True,
+) -> Any:
+    """A real scalar, checked (if concrete) to be finite and >= ``minimum`` (> when ``strict``)."""
+    if x is None or isinstance(x, (str, bytes)) or (isinstance(x, bool)):
+        raise ValueError(f"{name}: expected a number, got {x!r}")
+    if not hasattr(x, "shape"):
+        try:
+            x = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name}: expected a number, got {type(x).__name__}") from None
+    if tuple(x.shape) != ():
+        raise ValueError(f"{name}: expected a scalar, got shape {tuple(x.shape)}")
+    if np.dtype(x.dtype).kind not in "fiu":
+        raise ValueError(f"{name}: expected a real number, got dtype {x.dtype}")
+    host = _host(x)
+    if host is not None:
+        v = float(host)
         if not np.isfinite(v):
             raise ValueError(f"{name}: expected a finite number, got {v}")
         if minimum is not None:
@@ -108,18 +152,26 @@ def scalar(name: str, x: Any, *, minimum: float | None = 0.0, strict: bool = Fal
                 raise ValueError(f"{name}: expected a number > {minimum}, got {v}")
             if not strict and not v >= minimum:
                 raise ValueError(f"{name}: expected a number >= {minimum}, got {v}")
+    if not convert:
+        return x
+    out = jnp.asarray(x)
+    if not jnp.issubdtype(out.dtype, jnp.floating):
+        out = out.astype(float)
     return out
 
 
-def rotations(name: str, rot: jnp.ndarray) -> None:
+def rotations(name: str, rot: Any) -> None:
     """Check that every (3, 3) block of ``rot`` is a proper rotation (if concrete)."""
-    if not is_concrete(rot):
+    r = _host(rot)
+    if r is None:
         return
-    r = np.asarray(rot, dtype=float)
+    r = r.astype(float)
     eye = np.eye(3)
     err = np.abs(np.einsum("...ji,...jk->...ik", r, r) - eye).max(axis=(-2, -1))
     det = np.linalg.det(r)
-    bad = np.flatnonzero((err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE))
+    bad = np.flatnonzero(
+        np.atleast_1d((err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE))
+    )
     if bad.size:
         raise ValueError(
             f"{name}: expected rotation matrices (R^T R = I, det R = +1 within "
@@ -127,29 +179,42 @@ def rotations(name: str, rot: jnp.ndarray) -> None:
         )
 
 
-def grasp(name: str, x: Any, dims: dict[str, int]) -> jnp.ndarray:
+def grasp(name: str, x: Any, dims: dict[str, int]) -> Any:
     """A (G, P) boolean grasp matrix in which every gripper holds at least one point."""
-    g = array(name, x, ("G", "P"), dims, finite=False)
-    if is_concrete(x):
-        gb = np.asarray(x)
+    if x is None:
+        raise ValueError(f"{name}: expected a boolean (G, P) matrix, got None")
+    if not hasattr(x, "shape"):
+        x = np.asarray(x)
+    array(name, x, ("G", "P"), dims, finite=False, convert=False)
+    gb = _host(x)
+    if gb is not None:
         if gb.dtype != bool and not np.all((gb == 0) | (gb == 1)):
             raise ValueError(f"{name}: expected a boolean (G, P) matrix, got values other than 0/1")
         held = np.asarray(gb, dtype=bool).sum(axis=1)
         empty = np.flatnonzero(held == 0)
         if empty.size:
             raise ValueError(f"{name}: gripper {int(empty[0])} holds no point (row of all False)")
-    return g.astype(bool)
+    return jnp.asarray(x).astype(bool)
 
 
-def rest_distances(name: str, x: Any, dims: dict[str, int]) -> jnp.ndarray:
-    """A (P, P) symmetric matrix of non-negative, finite rest distances with zero diagonal."""
+def rest_distances(name: str, x: Any, dims: dict[str, int]) -> Any:
+    """A (P, P) symmetric matrix of finite rest distances: zero diagonal, positive elsewhere."""
     r = array(name, x, ("P", "P"), dims)
-    if is_concrete(x):
-        rn = np.asarray(r)
+    rn = _host(r)
+    if rn is not None:
         if np.any(rn < 0):
             raise ValueError(f"{name}: expected non-negative distances")
         if np.any(np.abs(np.diag(rn)) > 0):
             raise ValueError(f"{name}: expected a zero diagonal")
+        scale = max(float(np.abs(rn).max()), 1e-300)
+        if np.abs(rn - rn.T).max() > SYMMETRY_TOLERANCE * scale:
+            raise ValueError(f"{name}: expected a symmetric matrix (rest[i, j] == rest[j, i])")
+        off = rn[~np.eye(rn.shape[0], dtype=bool)]
+        if off.size and not np.all(off > 0):
+            raise ValueError(
+                f"{name}: expected positive distances between distinct points (two points "
+                "cannot rest at the same place)"
+            )
     return r
 
 
@@ -157,11 +222,13 @@ def setting(
     name: str, value: Any, minimum: float, *, strict: bool = False, below: float | None = None
 ) -> float:
     """A static float setting: finite, >= minimum (> when ``strict``), < ``below`` if given."""
+    if isinstance(value, (bool, str, bytes)) or value is None:
+        raise ValueError(f"{name}: expected a number, got {value!r}")
     try:
         v = float(value)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name}: expected a number, got {value!r}") from err
-    ok = np.isfinite(v) and (v > minimum if strict else v >= minimum)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {value!r}") from None
+    ok = bool(np.isfinite(v)) and (v > minimum if strict else v >= minimum)
     if below is not None:
         ok = ok and v < below
     if not ok:
@@ -170,3 +237,19 @@ def setting(
         )
         raise ValueError(f"{name}: expected a finite number {rng}, got {value}")
     return v
+
+
+def integer_setting(name: str, value: Any, minimum: int) -> int:
+    """A static integer setting >= ``minimum`` (bools and non-integral floats rejected)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    if int(value) < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+def boolean(name: str, value: Any) -> bool:
+    """A flag that must be a real ``bool`` (``'no'`` or ``1`` are rejected, not guessed)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name}: expected True or False, got {value!r}")
+    return bool(value)

@@ -1,7 +1,10 @@
 """Frozen pytree dataclasses and the test for "is this a concrete value?".
 
-Dataclass pytrees are re-built by JAX with tracers, abstract values or placeholders as leaves, so
-validation in ``__post_init__`` must only ever look at concrete values (see :func:`is_concrete`).
+:func:`pytree_dataclass` registers a frozen dataclass as a JAX pytree whose *unflatten* bypasses
+``__init__`` and ``__post_init__``: JAX rebuilds pytrees with tracers, abstract values,
+``in_axes`` integers or ``None`` placeholders as leaves, and validation must never run on those.
+Validation therefore runs exactly once, when a user constructs the object, and only on concrete
+values (:func:`is_concrete`); inside a traced function it steps aside.
 """
 
 from __future__ import annotations
@@ -12,17 +15,48 @@ from typing import Any, TypeVar, dataclass_transform
 import jax
 import numpy as np
 
+__all__ = ["is_concrete", "is_host_value", "is_traced", "pytree_dataclass", "static_field"]
+
 T = TypeVar("T")
 
 
 def static_field(**kwargs: Any) -> Any:
+    """A dataclass field stored in the pytree's aux data (hashable, compared by jit)."""
     return dataclasses.field(metadata={"static": True}, **kwargs)
 
 
 @dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, static_field))
 def pytree_dataclass(cls: type[T]) -> type[T]:
-    """A frozen dataclass registered as a JAX pytree; fields marked ``static_field`` are aux data."""
-    return jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(cls))
+    """A frozen dataclass registered as a JAX pytree; ``static_field`` fields are aux data."""
+    dc = dataclasses.dataclass(frozen=True)(cls)
+    fields = dataclasses.fields(dc)  # type: ignore[arg-type]
+    data = tuple(f.name for f in fields if not f.metadata.get("static"))
+    meta = tuple(f.name for f in fields if f.metadata.get("static"))
+    keys = tuple(jax.tree_util.GetAttrKey(n) for n in data)
+
+    def flatten_with_keys(x: Any) -> tuple[list[tuple[Any, Any]], tuple[Any, ...]]:
+        return [(k, getattr(x, n)) for k, n in zip(keys, data, strict=True)], tuple(
+            getattr(x, n) for n in meta
+        )
+
+    def flatten(x: Any) -> tuple[list[Any], tuple[Any, ...]]:
+        return [getattr(x, n) for n in data], tuple(getattr(x, n) for n in meta)
+
+    def unflatten(aux: tuple[Any, ...], children: Any) -> Any:
+        obj = object.__new__(dc)
+        for n, v in zip(data, children, strict=True):
+            object.__setattr__(obj, n, v)
+        for n, v in zip(meta, aux, strict=True):
+            object.__setattr__(obj, n, v)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(dc, flatten_with_keys, unflatten, flatten)
+    return dc  # type: ignore[return-value]
+
+
+def is_traced(x: Any) -> bool:
+    """True if any leaf of ``x`` is a JAX tracer (we are inside jit, vmap or grad)."""
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
 
 
 def is_concrete(x: Any) -> bool:

@@ -1,33 +1,37 @@
 """Controllers: the paper's constrained projected-gradient controller and the Berenson 2013
-benchmark (DESIGN §5).
+benchmark, as pure jitted functions over frozen specs, with thin validating wrappers.
 
-:class:`NewController` minimises ``e(qdot) = sqrt(sum_i w_i |pdot_i(qdot) - pdot_d,i|^2)`` with the
-directional-rigidity model and obstacle projection, over the feasible set C
-(:mod:`dirigid_jax.constraints`), by projected gradient descent: exact ``jax.grad`` gradient
-(or, for timing comparisons only, the paper's central differences), normalised; step
-``dq_max / (2 dt)`` shrunk by 0.7 up to 12 times until e decreases; a trial step that leaves C is
-replaced by its nearest point of C (:mod:`dirigid_jax.projection`); stop on a relative decrease
-below 1e-6 or an iteration cap. The whole loop is one jitted function.
+* :func:`new_control` (wrapped by :class:`NewController`) minimises the Eq. 1 objective
+  ``e(qdot) = sqrt(sum_i w_i |pdot_i(qdot) - pdot_d,i|^2)`` (:func:`controller_objective`, with
+  the directional-rigidity model and the Eq. 9 obstacle projection) over the feasible set C
+  (:mod:`dirigid_jax.constraints`) by projected gradient descent (:mod:`dirigid_jax.optimize`):
+  exact ``jax.grad`` gradient (or the paper's central differences), normalised; step
+  ``dq_max / (2 dt)`` shrunk by 0.7 up to 12 times until e decreases; a trial step that leaves C
+  is replaced by its nearest point of C (:mod:`dirigid_jax.projection`).
+* :func:`benchmark_control` (wrapped by :class:`BenchmarkController`) is Berenson 2013 as the
+  authors' code ran it: the stretching-corrected desired motion, weighted damped least squares
+  with the diminishing-rigidity Jacobian, the authors' weighted per-gripper clamp, and null-space
+  obstacle avoidance.
 
-:class:`BenchmarkController` is Berenson 2013 as the authors' code ran it: stretching-corrected
-desired motion, weighted damped least squares with the diminishing-rigidity Jacobian, a
-per-gripper clamp, and null-space obstacle avoidance.
-
-Desired motions are point *velocities* (m/s), weights are per point; commands are twists (G, 6)
-in the DESIGN §3 convention.
+The specs (:class:`NewControllerSpec`, :class:`BenchmarkSpec`) hold the object, pairs,
+parameters and obstacles as pytree data and the settings as static fields: one compiled function
+serves every instance with equal settings, and a spec can be traced (vmapped over parameters or
+obstacles). Desired motions are point *velocities* (m/s) with per-point weights; commands are
+twists (G, 6), ``[v (m/s, world), omega (rad/s, gripper frame)]``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from dirigid_jax import _checks
-from dirigid_jax._math import safe_norm, safe_normalize
+from dirigid_jax._math import cast_floats, safe_norm, safe_normalize
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import (
     ConstraintSet,
@@ -36,257 +40,231 @@ from dirigid_jax.constraints import (
     build_constraints,
     max_violation,
 )
-from dirigid_jax.geometry import StretchingPairs
+from dirigid_jax.geometry import StretchingPairs, check_pairs
 from dirigid_jax.models import (
     DeformableObject,
     DiminishingRigidity,
     DirectionalRigidity,
     ObjectState,
+    check_state,
     diminishing_jacobian_of,
     predict_velocities,
 )
 from dirigid_jax.obstacles import as_primitives, distance_and_normal
-from dirigid_jax.projection import (
-    FEASIBILITY_TOL,
-    ClarabelProjector,
-    Status,
-    project_in_jit,
-)
+from dirigid_jax.optimize import OptimizerSettings, projected_gradient
+from dirigid_jax.options import Backend, resolve
+from dirigid_jax.projection import FEASIBILITY_TOL, LOOP_PROJECTOR, project_in_jit
+from dirigid_jax.results import BenchmarkInfo, ControlInfo, Status
+
+__all__ = [
+    "AUTHORS_WORLD_SCALE",
+    "BenchmarkController",
+    "BenchmarkSettings",
+    "BenchmarkSpec",
+    "NewController",
+    "NewControllerSpec",
+    "OptimizerSettings",
+    "benchmark_control",
+    "benchmark_desired_motion",
+    "clamp_weighted",
+    "controller_objective",
+    "new_control",
+    "stretching_correction",
+]
+
+# The authors ran their Bullet world scaled x20 (lengths only; time and angles unscaled).
+AUTHORS_WORLD_SCALE = 20.0
+
+
+# ----------------------------------------------------------------------------------------------
+# The new controller (Eq. 1)
+# ----------------------------------------------------------------------------------------------
 
 
 @pytree_dataclass
-class OptimizerSettings:
-    """Projected-gradient settings (static)."""
+class NewControllerSpec:
+    """Everything the new controller needs besides the state and the desired motion.
 
-    max_iterations: int = static_field(default=50)
-    max_backtracks: int = static_field(default=12)
-    shrink: float = static_field(default=0.7)
-    rel_tol: float = static_field(default=1e-6)
-    gradient: str = static_field(default="autodiff")  # or "central" (the paper's, timing only)
-    fd_step: float = static_field(default=1e-6)  # central-difference step (velocity units)
+    ``obstacles`` are what the model sees (Eq. 9: the contact surfaces as the object's points
+    meet them); ``gripper_obstacles`` are what the collision constraint (Eq. 10) keeps ``l_c``
+    away from (the bare surfaces). Settings are static.
+    """
 
-    def __post_init__(self) -> None:
-        if self.gradient not in ("autodiff", "central"):
-            raise ValueError(f"gradient: expected 'autodiff' or 'central', got {self.gradient!r}")
-        if isinstance(self.max_iterations, int) and self.max_iterations < 1:
-            raise ValueError(f"max_iterations: expected >= 1, got {self.max_iterations}")
-        if isinstance(self.shrink, float) and not 0.0 < self.shrink < 1.0:
-            raise ValueError(f"shrink: expected a factor in (0, 1), got {self.shrink}")
-
-
-@pytree_dataclass
-class ControlInfo:
-    """What one controller call did. ``status`` holds a :class:`~dirigid_jax.projection.Status`."""
-
-    iterations: Int[Array, ""]
-    model_evals: Int[Array, ""]  # objective evaluations (line search + numerical gradient)
-    gradient_evals: Int[Array, ""]  # autodiff gradient evaluations (one forward + backward each)
-    projections: Int[Array, ""]
-    objective_start: Float[Array, ""]  # e(0)
-    objective_end: Float[Array, ""]
-    status: Int[Array, ""]
-    stretching_active: Bool[Array, ""]
-    active: Bool[Array, " K"]  # ball, half-spaces (one per gripper), cones
-    max_violation: Float[Array, ""]
+    obj: DeformableObject
+    pairs: StretchingPairs
+    params: DirectionalRigidity
+    obstacles: tuple[Any, ...]
+    gripper_obstacles: tuple[Any, ...]
+    settings: ConstraintSettings = static_field(default=ConstraintSettings())
+    optimizer: OptimizerSettings = static_field(default=OptimizerSettings())
+    backend: Backend = static_field(default=Backend.JAX)
 
 
-def _objective(
-    params: DirectionalRigidity,
-    obj: DeformableObject,
+def controller_objective(
+    spec: NewControllerSpec,
     state: ObjectState,
-    obstacles: Any,
-    dt: float,
-    desired: Array,
-    weights: Array,
-    x: Array,
+    desired: Float[Array, "P 3"],
+    weights: Float[Array, " P"],
+    twist: Float[Array, "G 6"],
+) -> Float[Array, ""]:
+    """The Eq. 1 objective ``e(qdot) = sqrt(sum_i w_i |pdot_i(qdot) - pdot_d,i|^2)`` (m/s).
+
+    Pure and differentiable in every argument (twist, state, desired motion, weights, the
+    model parameters in ``spec.params``): the documented entry point for gradients of the
+    controller's objective. ``twist`` may be (G, 6) or (6G,).
+    """
+    x = jnp.reshape(twist, (-1,))
+    return jnp.sqrt(jnp.maximum(_objective2(spec, state, desired, weights, x), 0.0))
+
+
+def _objective2(
+    spec: NewControllerSpec, state: ObjectState, desired: Array, weights: Array, x: Array
 ) -> Array:
-    """Squared objective e(qdot)^2 (its gradient is finite everywhere; e = sqrt of it)."""
-    pdot = predict_velocities(params, obj, state, x.reshape(-1, 6), obstacles, dt)
+    pdot = predict_velocities(
+        spec.params, spec.obj, state, x.reshape(-1, 6), spec.obstacles, spec.settings.dt
+    )
     return jnp.sum(weights * jnp.sum((pdot - desired) ** 2, axis=1))
 
 
-def _central_gradient(f: Any, x: Array, h: float) -> Array:
-    """The paper's numerical gradient: 2 * n sequential objective evaluations."""
-    eye = jnp.eye(x.shape[0], dtype=x.dtype)
-
-    def one(e: Array) -> Array:
-        return (f(x + h * e) - f(x - h * e)) / (2.0 * h)
-
-    return jax.lax.map(one, eye)
+@jax.custom_jvp
+def _not_differentiable(x: Any) -> Any:
+    return x
 
 
-def optimize(
-    params: DirectionalRigidity,
-    obj: DeformableObject,
+@_not_differentiable.defjvp
+def _not_differentiable_jvp(primals: Any, tangents: Any) -> Any:
+    raise ValueError(
+        "new_control / NewController: the command is the result of an iterative constrained "
+        "search (line search, projections) and is not differentiable; differentiate "
+        "dirigid_jax.controller_objective (the Eq. 1 objective) instead"
+    )
+
+
+def new_control(
+    spec: NewControllerSpec,
     state: ObjectState,
-    obstacles: Any,
-    c: ConstraintSet,
     desired: Float[Array, "P 3"],
     weights: Float[Array, " P"],
-    x_init: Float[Array, " n"],
-    dt: float,
-    opt: OptimizerSettings,
-    backend: str = "jax",
-    projector: ClarabelProjector | None = None,
-) -> tuple[Float[Array, " n"], ControlInfo]:
-    """Projected gradient descent on e over C (pure; jit it). Returns the twist and the info."""
-    n = c.dim
-    dtype = desired.dtype
+    warm_start: Float[Array, " n"],
+) -> tuple[Float[Array, "G 6"], ControlInfo]:
+    """One call of the paper's controller (pure; jit and vmap it; not differentiable).
+
+    Args:
+        spec: object, pairs, parameters, obstacles and settings.
+        state: current points and gripper poses.
+        desired: (P, 3) desired point velocities (m/s).
+        weights: (P,) non-negative weights.
+        warm_start: (6G,) starting twist (zeros for the paper's start at qdot = 0); used only
+            if it is no worse than 0.
+
+    Returns:
+        The command (G, 6) and a :class:`~dirigid_jax.results.ControlInfo`. An empty feasible
+        set gives status ``INFEASIBLE`` and zero motion.
+    """
+    state, desired, weights = _not_differentiable((state, desired, weights))
+    dtype = state.points.dtype
+    spec = dataclasses.replace(
+        spec,
+        params=cast_floats(spec.params, dtype),
+        obstacles=cast_floats(spec.obstacles, dtype),
+        gripper_obstacles=cast_floats(spec.gripper_obstacles, dtype),
+    )
+    desired, weights, x_init = cast_floats((desired, weights, warm_start), dtype)
+    c = build_constraints(
+        spec.settings,
+        state.points,
+        state.gripper_pos,
+        spec.obj.rest_distances,
+        spec.pairs,
+        spec.gripper_obstacles,
+    )
 
     def f2(x: Array) -> Array:
-        return _objective(params, obj, state, obstacles, dt, desired, weights, x)
+        return _objective2(spec, state, desired, weights, x)
 
-    def e(x: Array) -> Array:
-        return jnp.sqrt(jnp.maximum(f2(x), 0.0))
+    def project(x: Array) -> tuple[Array, Array]:
+        res = project_in_jit(x, c, spec.backend, LOOP_PROJECTOR)
+        return res.x, res.status
 
     def feasible(x: Array) -> Array:
         return max_violation(x, c) <= FEASIBILITY_TOL
 
-    def to_c(x: Array) -> tuple[Array, Array]:
-        res = project_in_jit(x, c, backend, projector)
-        return res.x, res.status
-
-    zero = jnp.zeros(n, dtype)
-    e_zero = e(zero)
-    # Start: 0 (or the warm start), moved into C if it lies outside.
-    x0 = x_init
-    x0_in = feasible(x0)
-    x0p, st0 = jax.lax.cond(x0_in, lambda x: (x, jnp.asarray(Status.SOLVED, jnp.int32)), to_c, x0)
-    start_ok = (st0 == Status.SOLVED) | (st0 == Status.FALLBACK)
-    f_start = e(x0p)
-    # Keep the better of the projected start and 0 when 0 is feasible (guarantees e <= e(0)).
-    zero_ok = feasible(zero)
-    use_zero = zero_ok & (e_zero <= f_start)
-    x0p = jnp.where(use_zero, zero, x0p)
-    f_start = jnp.where(use_zero, e_zero, f_start)
-    step0 = jnp.asarray(c.radius / 2.0, dtype)  # dq_max / (2 dt)
-
-    grad_f2 = jax.grad(f2)
-
-    def gradient(x: Array) -> tuple[Array, Array, Array]:
-        if opt.gradient == "central":
-            return (
-                _central_gradient(f2, x, opt.fd_step),
-                jnp.asarray(2 * n, jnp.int32),
-                jnp.asarray(0, jnp.int32),
-            )
-        return grad_f2(x), jnp.asarray(0, jnp.int32), jnp.asarray(1, jnp.int32)
-
-    def outer_cond(s):  # type: ignore[no-untyped-def]
-        return (s["it"] < opt.max_iterations) & ~s["done"]
-
-    def outer_body(s):  # type: ignore[no-untyped-def]
-        x, fx = s["x"], s["f"]
-        g, fd_evals, g_evals = gradient(x)
-        gn = safe_norm(g)
-        d = -safe_normalize(g)
-
-        def ls_cond(t):  # type: ignore[no-untyped-def]
-            return (t["k"] <= opt.max_backtracks) & ~t["accepted"]
-
-        def ls_body(t):  # type: ignore[no-untyped-def]
-            trial = x + t["step"] * d
-            inside = feasible(trial)
-            proj, st = jax.lax.cond(
-                inside, lambda y: (y, jnp.asarray(Status.SOLVED, jnp.int32)), to_c, trial
-            )
-            good = (st == Status.SOLVED) | (st == Status.FALLBACK)
-            f_try = e(proj)
-            accepted = good & (f_try < fx)
-            return {
-                "k": t["k"] + 1,
-                "step": t["step"] * opt.shrink,
-                "accepted": accepted,
-                "x": jnp.where(accepted, proj, t["x"]),
-                "f": jnp.where(accepted, f_try, t["f"]),
-                "evals": t["evals"] + 1,
-                "proj": t["proj"] + (~inside).astype(jnp.int32),
-                "fallback": t["fallback"] | (st == Status.FALLBACK),
-            }
-
-        t0 = {
-            "k": jnp.asarray(0, jnp.int32),
-            "step": step0,
-            "accepted": jnp.asarray(False),
-            "x": x,
-            "f": fx,
-            "evals": jnp.asarray(0, jnp.int32),
-            "proj": jnp.asarray(0, jnp.int32),
-            "fallback": jnp.asarray(False),
-        }
-        t = jax.lax.while_loop(ls_cond, ls_body, t0)
-        rel = (fx - t["f"]) / jnp.maximum(fx, jnp.finfo(dtype).tiny)
-        done = ~t["accepted"] | (rel < opt.rel_tol) | (gn == 0)
-        return {
-            "x": t["x"],
-            "f": t["f"],
-            "it": s["it"] + 1,
-            "done": done,
-            "evals": s["evals"] + t["evals"] + fd_evals,
-            "grads": s["grads"] + g_evals,
-            "proj": s["proj"] + t["proj"],
-            "fallback": s["fallback"] | t["fallback"],
-        }
-
-    s0 = {
-        "x": x0p,
-        "f": f_start,
-        "it": jnp.asarray(0, jnp.int32),
-        "done": ~start_ok,
-        "evals": jnp.asarray(3, jnp.int32),
-        "grads": jnp.asarray(0, jnp.int32),
-        "proj": (~x0_in).astype(jnp.int32),
-        "fallback": st0 == Status.FALLBACK,
-    }
-    s = jax.lax.while_loop(outer_cond, outer_body, s0)
-    status = jnp.where(
-        start_ok, jnp.where(s["fallback"], Status.FALLBACK, Status.SOLVED), st0
-    ).astype(jnp.int32)
-    x = jnp.where(start_ok, s["x"], zero)
+    step0 = c.radius / 2.0  # dq_max / (2 dt)
+    s = projected_gradient(f2, x_init, project, feasible, step0, spec.optimizer)
+    ok = (s.status == Status.SOLVED) | (s.status == Status.FALLBACK)
+    status = jnp.where(ok, jnp.where(s.fallback, Status.FALLBACK, Status.SOLVED), s.status)
+    x = jnp.where(ok, s.x, jnp.zeros_like(s.x))
+    e_zero = jnp.sqrt(jnp.maximum(f2(jnp.zeros_like(x)), 0.0))
     info = ControlInfo(
-        iterations=s["it"],
-        model_evals=s["evals"],
-        gradient_evals=s["grads"],
-        projections=s["proj"],
+        iterations=s.iteration,
+        model_evals=s.model_evals + 1,
+        gradient_evals=s.gradient_evals,
+        projections=s.projections,
         objective_start=e_zero,
-        objective_end=jnp.where(start_ok, s["f"], e_zero),
-        status=status,
+        objective_end=jnp.where(ok, s.f, e_zero),
+        status=status.astype(jnp.int32),
         stretching_active=c.cone_active,
+        iteration_cap=ok & ~s.done,
         active=active_constraints(x, c),
         max_violation=max_violation(x, c),
     )
-    return x, info
+    return x.reshape(-1, 6), info
 
 
-def _check_motion(obj: DeformableObject, desired: Any, weights: Any) -> tuple[Any, Any]:
-    """Validate desired velocities (P, 3) and weights (P,) on the host (no eager JAX ops)."""
-    num_p = obj.num_points
-    pd = _host_array("desired_velocity", desired, (num_p, 3), "(P, 3)")
+_new_control_jit = jax.jit(new_control)
+
+
+def _motion(obj: DeformableObject, desired: Any, weights: Any) -> tuple[Any, Any]:
+    """Validate desired velocities (P, 3) and weights (P,), without eager JAX operations."""
+    dims = {"P": obj.rest_distances.shape[0]}
+    pd = _checks.array("desired_velocity", desired, ("P", 3), dims, convert=False)
     if weights is None:
-        return pd, np.ones(num_p, dtype=pd.dtype)
-    w = _host_array("weights", weights, (num_p,), "(P,)")
-    if np.any(w < 0):
+        return pd, np.ones(dims["P"], dtype=np.dtype(pd.dtype))
+    w = _checks.array("weights", weights, ("P",), dims, convert=False)
+    if not isinstance(w, jax.core.Tracer) and np.any(np.asarray(w) < 0):
         raise ValueError("weights: expected non-negative per-point weights")
     return pd, w
 
 
-def _host_array(name: str, x: Any, shape: tuple[int, ...], sym: str) -> np.ndarray:
-    a = np.asarray(x)
-    if not np.issubdtype(a.dtype, np.floating):
-        a = a.astype(float)
-    if a.shape != shape:
-        raise ValueError(f"{name}: expected shape {sym} = {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: expected finite values, found NaN or inf")
-    return a
+def _as_twist(name: str, x: Any, num_g: int) -> Any:
+    """A (G, 6) or (6G,) twist as a flat (6G,) vector (shape always, finite when concrete)."""
+    if x is None:
+        raise ValueError(f"{name}: expected a (G, 6) twist, got None")
+    t = x if hasattr(x, "shape") and hasattr(x, "dtype") else np.asarray(x, dtype=float)
+    if tuple(t.shape) not in ((num_g, 6), (6 * num_g,)):
+        raise ValueError(
+            f"{name}: expected shape (G, 6) = ({num_g}, 6) or (6G,) = ({6 * num_g},), "
+            f"got {tuple(t.shape)}"
+        )
+    return _checks.array(name, t.reshape(-1), (6 * num_g,), convert=False)
+
+
+def _settings(name: str, value: Any, cls: type) -> Any:
+    if value is None:
+        return cls()
+    if not isinstance(value, cls):
+        raise ValueError(f"{name}: expected {cls.__name__}, got {type(value).__name__}")
+    return value
 
 
 class NewController:
     """The paper's controller (Eq. 1): constrained projected gradient on the directional model.
 
     ``controller(state, desired_velocity, weights=None, warm_start=None)`` returns
-    ``(twist (G, 6), ControlInfo)``. ``backend`` selects the projection (``"jax"``: Dykstra in the
-    same jit with a Clarabel fallback; ``"clarabel"``: Clarabel through a host callback).
+    ``(twist (G, 6), ControlInfo)``; it is a validating wrapper over the jitted pure function
+    :func:`new_control` on :attr:`spec`. The controller is immutable: :meth:`replace` returns
+    one with other obstacles, parameters or settings.
+
+    Args:
+        obj: the object (:meth:`~dirigid_jax.DeformableObject.create`).
+        pairs: stretching-avoidance pairs of this object (:func:`~dirigid_jax.stretching_pairs`).
+        params: :class:`~dirigid_jax.DirectionalRigidity` (paper defaults if None).
+        obstacles: what the model sees (Eq. 9), a primitive, a union or a sequence.
+        settings: :class:`~dirigid_jax.ConstraintSettings` (dt, dq_max, l_c, gamma_s, s_s).
+        optimizer: :class:`~dirigid_jax.OptimizerSettings`.
+        backend: projection backend, ``"jax"`` (Dykstra in the same jit, Clarabel fallback)
+            or ``"clarabel"`` (Clarabel through a host callback).
+        gripper_obstacles: what the grippers keep ``l_c`` from (Eq. 10); ``obstacles`` if None.
     """
 
     def __init__(
@@ -297,190 +275,305 @@ class NewController:
         obstacles: Any = None,
         settings: ConstraintSettings | None = None,
         optimizer: OptimizerSettings | None = None,
-        backend: str = "jax",
+        backend: Backend | str = Backend.JAX,
+        gripper_obstacles: Any = None,
     ) -> None:
-        if backend not in ("jax", "clarabel"):
-            raise ValueError(f"backend: expected 'jax' or 'clarabel', got {backend!r}")
-        self.obj = obj
-        self.pairs = pairs
-        self.params = params or DirectionalRigidity()
-        self.obstacles = tuple(as_primitives(obstacles))
-        self.settings = settings or ConstraintSettings()
-        self.optimizer = optimizer or OptimizerSettings()
-        self.backend = backend
-        # Inside the loop a projection only has to be feasible (the interior point guarantees it)
-        # and near-optimal; the Newton polish would cost ~0.2 ms per projection for 1e-6 in x.
-        self.projector = ClarabelProjector(polish=False)
-        self._run = jax.jit(self._step)
+        if not isinstance(obj, DeformableObject):
+            raise ValueError(f"obj: expected a DeformableObject, got {type(obj).__name__}")
+        check_pairs(pairs, np.asarray(obj.grasp))
+        if params is not None and not isinstance(params, DirectionalRigidity):
+            raise ValueError(f"params: expected DirectionalRigidity, got {type(params).__name__}")
+        model_obs = tuple(as_primitives(obstacles))
+        grip_obs = (
+            model_obs if gripper_obstacles is None else tuple(as_primitives(gripper_obstacles))
+        )
+        self._spec = NewControllerSpec(
+            obj=obj,
+            pairs=pairs,
+            params=params or DirectionalRigidity(),
+            obstacles=model_obs,
+            gripper_obstacles=grip_obs,
+            settings=_settings("settings", settings, ConstraintSettings),
+            optimizer=_settings("optimizer", optimizer, OptimizerSettings),
+            backend=resolve(Backend, backend, "backend"),
+        )
 
-    def _step(
-        self,
-        params: DirectionalRigidity,
-        obj: DeformableObject,
-        state: ObjectState,
-        desired: Array,
-        weights: Array,
-        x_init: Array,
-    ) -> tuple[Array, ControlInfo]:
-        c = build_constraints(
-            self.settings,
-            state.points,
-            state.gripper_pos,
-            obj.rest_distances,
-            self.pairs,
-            self.obstacles,
-        )
-        x, info = optimize(
-            params,
-            obj,
-            state,
-            self.obstacles,
-            c,
-            desired,
-            weights,
-            x_init,
-            self.settings.dt,
-            self.optimizer,
-            self.backend,
-            self.projector,
-        )
-        return x.reshape(-1, 6), info
+    @property
+    def spec(self) -> NewControllerSpec:
+        return self._spec
+
+    @property
+    def obj(self) -> DeformableObject:
+        return self._spec.obj
+
+    @property
+    def pairs(self) -> StretchingPairs:
+        return self._spec.pairs
+
+    @property
+    def params(self) -> DirectionalRigidity:
+        return self._spec.params
+
+    @property
+    def obstacles(self) -> tuple[Any, ...]:
+        return self._spec.obstacles
+
+    @property
+    def settings(self) -> ConstraintSettings:
+        return self._spec.settings
+
+    @property
+    def optimizer(self) -> OptimizerSettings:
+        return self._spec.optimizer
+
+    @property
+    def backend(self) -> Backend:
+        return self._spec.backend
+
+    def replace(self, **changes: Any) -> NewController:
+        """A copy with some constructor arguments changed (e.g. ``obstacles=...``)."""
+        s = self._spec
+        args: dict[str, Any] = {
+            "obj": s.obj,
+            "pairs": s.pairs,
+            "params": s.params,
+            "obstacles": s.obstacles,
+            "settings": s.settings,
+            "optimizer": s.optimizer,
+            "backend": s.backend,
+            "gripper_obstacles": s.gripper_obstacles,
+        }
+        unknown = set(changes) - set(args)
+        if unknown:
+            raise ValueError(f"replace: unknown argument(s) {sorted(unknown)}")
+        if "obstacles" in changes and "gripper_obstacles" not in changes:
+            if s.gripper_obstacles == s.obstacles:
+                args["gripper_obstacles"] = None
+        args.update(changes)
+        return NewController(**args)
 
     def constraints(self, state: ObjectState) -> ConstraintSet:
+        """The feasible set C the controller would use in ``state``."""
+        check_state(self.obj, state)
+        s = self._spec
         return build_constraints(
-            self.settings,
+            s.settings,
             state.points,
             state.gripper_pos,
-            self.obj.rest_distances,
-            self.pairs,
-            self.obstacles,
+            s.obj.rest_distances,
+            s.pairs,
+            s.gripper_obstacles,
         )
+
+    def objective(self, state: ObjectState, desired_velocity: Any, weights: Any, twist: Any) -> Any:
+        """e(twist) of Eq. 1 in ``state`` (see :func:`controller_objective`)."""
+        check_state(self.obj, state)
+        pd, w = _motion(self.obj, desired_velocity, weights)
+        t = _as_twist("twist", twist, self.obj.grasp.shape[0])
+        return controller_objective(self._spec, state, jnp.asarray(pd), jnp.asarray(w), t)
 
     def __call__(
         self, state: ObjectState, desired_velocity: Any, weights: Any = None, warm_start: Any = None
     ) -> tuple[Array, ControlInfo]:
-        pd, w = _check_motion(self.obj, desired_velocity, weights)
-        n = 6 * self.obj.num_grippers
+        """Command (G, 6) and :class:`~dirigid_jax.results.ControlInfo` for one control step.
+
+        Args:
+            state: current points and gripper poses of this object.
+            desired_velocity: (P, 3) desired point velocities (m/s).
+            weights: (P,) non-negative weights (ones if None).
+            warm_start: (G, 6) or (6G,) starting twist (e.g. the previous command).
+        """
+        check_state(self.obj, state)
+        pd, w = _motion(self.obj, desired_velocity, weights)
+        num_g = self.obj.grasp.shape[0]
         if warm_start is None:
-            x0 = np.zeros(n, pd.dtype)
+            x0 = np.zeros(6 * num_g, dtype=np.dtype(pd.dtype))
         else:
-            x0 = _host_array("warm_start", np.reshape(np.asarray(warm_start), (-1,)), (n,), "(6G,)")
-        return self._run(self.params, self.obj, state, pd, w, x0)
+            x0 = _as_twist("warm_start", warm_start, num_g)
+        return _new_control_jit(self._spec, state, pd, w, x0)
 
 
 # ----------------------------------------------------------------------------------------------
-# Benchmark: Berenson 2013
+# Benchmark: Berenson 2013, as the authors' code ran it
 # ----------------------------------------------------------------------------------------------
 
 
 @pytree_dataclass
 class BenchmarkSettings:
+    """Settings of the Berenson 2013 benchmark controller (static), in real units.
+
+    Attributes:
+        dt: control step (s). dq_max: largest gripper motion per step (m).
+        gamma_s: an edge longer than ``gamma_s * rest`` gets a stretching correction.
+        damping: lambda of the damped least squares, > 0.
+        beta_c: obstacle severity decay (1/m), ``severity = min(1, exp(-beta_c (l - offset)))``.
+        avoid_offset: severity is 1 below this gripper-obstacle distance (m).
+        correction_gain: the authors' 0.5 in ``0.5 (dist - rest)(p_j - p_i)``.
+        world_scale: the authors' world scale (20); the correction is evaluated in that world.
+        stretch_weight: the authors' weight factor, ``weight = 2000 (dist - rest)`` in their
+            world, i.e. ``2000 (dist - rest)`` in metres here relative to task weights in metres.
+        rotation_weight: metres per radian in the per-gripper clamp norm
+            ``sqrt(|v|^2 + (rotation_weight |omega|)^2) <= dq_max / dt``; the authors' weight 1/20
+            in their x20 world is 1/400 m/rad in real units.
+    """
+
     dt: float = static_field(default=0.01)
     dq_max: float = static_field(default=0.002)
     gamma_s: float = static_field(default=1.10)
-    damping: float = static_field(default=1e-4)  # lambda of the damped least squares
-    beta_c: float = static_field(default=200.0)  # obstacle severity decay (1/m)
-    avoid_offset: float = static_field(default=0.005)  # severity is 1 below this distance (m)
+    damping: float = static_field(default=1e-4)
+    beta_c: float = static_field(default=200.0)
+    avoid_offset: float = static_field(default=0.005)
     correction_gain: float = static_field(default=0.5)
+    world_scale: float = static_field(default=AUTHORS_WORLD_SCALE)
+    stretch_weight: float = static_field(default=2000.0)
+    rotation_weight: float = static_field(default=1.0 / AUTHORS_WORLD_SCALE**2)
 
     def __post_init__(self) -> None:
-        _checks.setting("dt", self.dt, 0.0, strict=True)
-        _checks.setting("dq_max", self.dq_max, 0.0, strict=True)
-        _checks.setting("gamma_s", self.gamma_s, 1.0)
-        _checks.setting("damping", self.damping, 0.0)
-        _checks.setting("beta_c", self.beta_c, 0.0)
+        for name, minimum, strict in (
+            ("dt", 0.0, True),
+            ("dq_max", 0.0, True),
+            ("gamma_s", 1.0, False),
+            ("damping", 0.0, True),
+            ("beta_c", 0.0, False),
+            ("avoid_offset", 0.0, False),
+            ("correction_gain", 0.0, False),
+            ("world_scale", 0.0, True),
+            ("stretch_weight", 0.0, False),
+            ("rotation_weight", 0.0, False),
+        ):
+            v = _checks.setting(name, getattr(self, name), minimum, strict=strict)
+            object.__setattr__(self, name, v)
 
 
 @pytree_dataclass
-class BenchmarkInfo:
-    stretched_edges: Int[Array, ""]
-    severity: Float[Array, " G"]
-    clamped: Bool[Array, " G"]
-    status: Int[Array, ""]
+class BenchmarkSpec:
+    """Data of the benchmark controller: object, parameters, mesh edges, gripper obstacles."""
+
+    obj: DeformableObject
+    params: DiminishingRigidity
+    edges: Int[Array, "E 2"]
+    rest_lengths: Float[Array, " E"]
+    obstacles: tuple[Any, ...]
+    settings: BenchmarkSettings = static_field(default=BenchmarkSettings())
 
 
 def stretching_correction(
     points: Float[Array, "P 3"],
     edges: Int[Array, "E 2"],
     rest_lengths: Float[Array, " E"],
-    gamma_s: float,
-    gain: float = 0.5,
-) -> tuple[Float[Array, "P 3"], Int[Array, ""]]:
-    """For every edge longer than gamma_s * rest: move each end toward the other by
-    ``gain * (dist - rest)`` along the unit edge direction (a displacement, metres)."""
+    settings: BenchmarkSettings,
+) -> tuple[Float[Array, "P 3"], Float[Array, " P"], Int[Array, ""]]:
+    """The authors' per-edge stretching correction, as a velocity (m/s), with its weights.
+
+    For every edge (i, j) with ``dist > gamma_s * rest`` and ``delta = dist - rest``, the
+    authors move the ends toward each other by ``0.5 delta' (p'_j - p'_i)`` per step in their
+    x20 world (primes: lengths scaled by s = 20; the direction is *not* normalised). In real
+    metres that displacement is ``0.5 s delta (p_j - p_i)`` per step, so the velocity is
+    ``0.5 s delta (p_j - p_i) / dt``. Each point's weight is the largest ``2000 delta`` over its
+    stretched edges (the authors' ``2000 delta'`` divided by s, as are the task weights).
+
+    Returns the correction velocity (P, 3), the weights (P,) and the number of stretched edges.
+    """
+    s = settings
     pi = points[edges[:, 0]]
     pj = points[edges[:, 1]]
-    dist = safe_norm(pj - pi)
-    over = dist > gamma_s * rest_lengths
-    mag = jnp.where(over, gain * (dist - rest_lengths), 0.0)
-    corr = mag[:, None] * safe_normalize(pj - pi)
-    out = jnp.zeros_like(points).at[edges[:, 0]].add(corr).at[edges[:, 1]].add(-corr)
-    return out, jnp.sum(over).astype(jnp.int32)
+    diff = pj - pi
+    dist = safe_norm(diff)
+    over = dist > s.gamma_s * rest_lengths
+    delta = jnp.where(over, dist - rest_lengths, 0.0)
+    step = (s.correction_gain * s.world_scale * delta)[:, None] * diff  # metres per step
+    corr = jnp.zeros_like(points).at[edges[:, 0]].add(step).at[edges[:, 1]].add(-step) / s.dt
+    w_edge = s.stretch_weight * delta
+    num_p = points.shape[0]
+    w = jnp.zeros(num_p, points.dtype).at[edges[:, 0]].max(w_edge).at[edges[:, 1]].max(w_edge)
+    return corr, w, jnp.sum(over).astype(jnp.int32)
 
 
-def combine_with_correction(
-    task: Float[Array, "P 3"], correction: Float[Array, "P 3"]
-) -> Float[Array, "P 3"]:
-    """Stretching correction plus the part of the task motion perpendicular to it, per point."""
+def benchmark_desired_motion(
+    task: Float[Array, "P 3"],
+    task_weights: Float[Array, " P"],
+    correction: Float[Array, "P 3"],
+    correction_weights: Float[Array, " P"],
+) -> tuple[Float[Array, "P 3"], Float[Array, " P"]]:
+    """The authors' combination: the stretching correction plus the part of the task motion
+    perpendicular to it, per point; weights summed and normalised by their maximum."""
     s_hat = safe_normalize(correction)
     perp = task - jnp.sum(task * s_hat, axis=1, keepdims=True) * s_hat
-    return correction + perp
+    w = task_weights + correction_weights
+    top = jnp.max(w)
+    return correction + perp, jnp.where(top > 0, w / jnp.where(top > 0, top, 1.0), w)
+
+
+def clamp_weighted(
+    q: Float[Array, "G 6"], vmax: Any, rotation_weight: float
+) -> tuple[Float[Array, "G 6"], Any]:
+    """Scale each gripper's twist so ``sqrt(|v|^2 + (w |omega|)^2) <= vmax`` (the authors'
+    weighted SE(3) clamp, ``ClampGripperPoseDeltas``); returns the twists and which were scaled."""
+    w = jnp.concatenate([jnp.ones(3, q.dtype), jnp.full(3, rotation_weight, q.dtype)])
+    n = safe_norm(q * w[None, :])
+    over = n > vmax
+    return jnp.where(over[:, None], q * (vmax / jnp.where(over, n, 1.0))[:, None], q), over
 
 
 def benchmark_control(
-    params: DiminishingRigidity,
-    obj: DeformableObject,
+    spec: BenchmarkSpec,
     state: ObjectState,
-    edges: Array,
-    rest_lengths: Array,
-    obstacles: Any,
-    desired: Array,
-    weights: Array,
-    settings: BenchmarkSettings,
-) -> tuple[Array, BenchmarkInfo]:
-    """Berenson 2013 (pure; jit it). Returns the twist (G, 6) and the info."""
-    num_g = state.gripper_pos.shape[0]
-    corr, n_over = stretching_correction(
-        state.points, edges, rest_lengths, settings.gamma_s, settings.correction_gain
+    desired: Float[Array, "P 3"],
+    weights: Float[Array, " P"],
+) -> tuple[Float[Array, "G 6"], BenchmarkInfo]:
+    """Berenson 2013 (pure; jit and vmap it). Returns the twist (G, 6) and the info."""
+    dtype = state.points.dtype
+    s = spec.settings
+    params, obstacles, rest_lengths = cast_floats(
+        (spec.params, spec.obstacles, spec.rest_lengths), dtype
     )
-    pd = combine_with_correction(desired, corr / settings.dt)
-    jac = diminishing_jacobian_of(params, obj, state)
-    wv = jnp.repeat(weights, 3)
+    desired, weights = cast_floats((desired, weights), dtype)
+    num_g = state.gripper_pos.shape[0]
+    corr, corr_w, n_over = stretching_correction(state.points, spec.edges, rest_lengths, s)
+    pd, w = benchmark_desired_motion(desired, weights, corr, corr_w)
+    jac = diminishing_jacobian_of(params, spec.obj, state)
+    wv = jnp.repeat(w, 3)
     jtw = jac.T * wv[None, :]
-    lhs = jtw @ jac + settings.damping * jnp.eye(6 * num_g, dtype=pd.dtype)
+    lhs = jtw @ jac + s.damping * jnp.eye(6 * num_g, dtype=dtype)
     q = jnp.linalg.solve(lhs, jtw @ pd.reshape(-1)).reshape(num_g, 6)
-    vmax = settings.dq_max / settings.dt
-    q, clamped = _clamp(q, vmax)
+    vmax = s.dq_max / s.dt
+    q, clamped = clamp_weighted(q, vmax, s.rotation_weight)
     prims = as_primitives(obstacles)
     if prims:
         dist, normal = jax.vmap(lambda x: distance_and_normal(prims, x))(state.gripper_pos)
-        severity = jnp.minimum(1.0, jnp.exp(-settings.beta_c * (dist - settings.avoid_offset)))
+        severity = jnp.minimum(1.0, jnp.exp(-s.beta_c * (dist - s.avoid_offset)))
         # Null-space blend with the point Jacobian J_c = [I 0] of the gripper centre: the
         # avoidance motion sets v_g, the null space keeps omega_g.
         v_avoid = normal * vmax
         v = severity[:, None] * v_avoid + (1.0 - severity[:, None]) * q[:, :3]
         q = jnp.concatenate([v, q[:, 3:]], axis=1)
-        q, clamped2 = _clamp(q, vmax)
+        q, clamped2 = clamp_weighted(q, vmax, s.rotation_weight)
         clamped = clamped | clamped2
     else:
-        severity = jnp.zeros(num_g, pd.dtype)
+        severity = jnp.zeros(num_g, dtype)
+    ok = jnp.all(jnp.isfinite(q))
     info = BenchmarkInfo(
         stretched_edges=n_over,
         severity=severity,
         clamped=clamped,
-        status=jnp.asarray(Status.SOLVED, jnp.int32),
+        status=jnp.where(ok, Status.SOLVED, Status.SOLVER_ERROR).astype(jnp.int32),
     )
-    return q, info
+    return jnp.where(ok, q, jnp.zeros_like(q)), info
 
 
-def _clamp(q: Array, vmax: float) -> tuple[Array, Array]:
-    n = safe_norm(q)
-    over = n > vmax
-    return jnp.where(over[:, None], q * (vmax / jnp.where(over, n, 1.0))[:, None], q), over
+_benchmark_control_jit = jax.jit(benchmark_control)
 
 
 class BenchmarkController:
-    """Berenson 2013 benchmark controller (DESIGN §5). ``edges`` are the rest-mesh edges."""
+    """Berenson 2013 benchmark controller; a validating wrapper over :func:`benchmark_control`.
+
+    Args:
+        obj: the object. edges: (E, 2) rest-mesh edges (integer point indices).
+        rest_positions: (P, 3) rest shape (edge rest lengths are measured on it).
+        params: :class:`~dirigid_jax.DiminishingRigidity` (10 rope / 14 cloth).
+        obstacles: what the grippers avoid (null-space blend).
+        settings: :class:`BenchmarkSettings`.
+    """
 
     def __init__(
         self,
@@ -491,24 +584,47 @@ class BenchmarkController:
         obstacles: Any = None,
         settings: BenchmarkSettings | None = None,
     ) -> None:
+        if not isinstance(obj, DeformableObject):
+            raise ValueError(f"obj: expected a DeformableObject, got {type(obj).__name__}")
+        num_p = obj.rest_distances.shape[0]
         e = np.asarray(edges)
-        if e.ndim != 2 or e.shape[1] != 2:
+        if e.ndim != 2 or e.shape[1] != 2 or e.shape[0] == 0 or e.dtype.kind not in "iu":
             raise ValueError(f"edges: expected an integer array of shape (E, 2), got {e.shape}")
-        x = np.asarray(rest_positions, dtype=float)
-        self.obj = obj
-        self.edges = jnp.asarray(e)
-        self.rest_lengths = jnp.asarray(np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1))
-        self.params = params or DiminishingRigidity()
-        self.obstacles = tuple(as_primitives(obstacles))
-        self.settings = settings or BenchmarkSettings()
-        self._run = jax.jit(
-            lambda p, o, s, pd, w: benchmark_control(
-                p, o, s, self.edges, self.rest_lengths, self.obstacles, pd, w, self.settings
-            )
+        if e.min() < 0 or e.max() >= num_p:
+            raise ValueError(f"edges: indices must lie in [0, {num_p}) for this object")
+        x = np.asarray(
+            _checks.array("rest_positions", rest_positions, (num_p, 3), convert=False), dtype=float
         )
+        lengths = np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1)
+        if not np.all(lengths > 0):
+            raise ValueError("edges: every edge must join two distinct rest positions")
+        if params is not None and not isinstance(params, DiminishingRigidity):
+            raise ValueError(f"params: expected DiminishingRigidity, got {type(params).__name__}")
+        self._spec = BenchmarkSpec(
+            obj=obj,
+            params=params or DiminishingRigidity(),
+            edges=jnp.asarray(e, dtype=jnp.int32),
+            rest_lengths=jnp.asarray(lengths),
+            obstacles=tuple(as_primitives(obstacles)),
+            settings=_settings("settings", settings, BenchmarkSettings),
+        )
+
+    @property
+    def spec(self) -> BenchmarkSpec:
+        return self._spec
+
+    @property
+    def obj(self) -> DeformableObject:
+        return self._spec.obj
+
+    @property
+    def settings(self) -> BenchmarkSettings:
+        return self._spec.settings
 
     def __call__(
         self, state: ObjectState, desired_velocity: Any, weights: Any = None
     ) -> tuple[Array, BenchmarkInfo]:
-        pd, w = _check_motion(self.obj, desired_velocity, weights)
-        return self._run(self.params, self.obj, state, pd, w)
+        """Command (G, 6) and :class:`~dirigid_jax.results.BenchmarkInfo` for one step."""
+        check_state(self.obj, state)
+        pd, w = _motion(self.obj, desired_velocity, weights)
+        return _benchmark_control_jit(self._spec, state, pd, w)

@@ -18,8 +18,31 @@ import scipy.sparse.csgraph
 from jaxtyping import Array, Bool, Float, Int
 
 from dirigid_jax import _checks
-from dirigid_jax._math import safe_normalize
+from dirigid_jax._math import safe_norm, safe_normalize
 from dirigid_jax._pytree import pytree_dataclass
+
+__all__ = [
+    "HELD_DISTANCE",
+    "SOFT_STRETCH_TEMPERATURE",
+    "GraspGeometry",
+    "StretchingPairs",
+    "check_pairs",
+    "cloth_edges",
+    "cloth_rest_positions",
+    "euclidean_rest_distances",
+    "grasp_from_indices",
+    "grasp_from_radius",
+    "grasp_geometry",
+    "mesh_rest_distances",
+    "rope_edges",
+    "rope_rest_positions",
+    "soft_stretch_ratio",
+    "soft_stretch_ratio_core",
+    "stretch_ratio",
+    "stretch_ratio_core",
+    "stretching_avoidance_vectors",
+    "stretching_pairs",
+]
 
 # A point is "held" by a gripper when its rest distance to the gripper's grasp set is below this
 # (DESIGN §4: rho < 1e-5 m).
@@ -31,28 +54,31 @@ HELD_DISTANCE = 1e-5
 # ----------------------------------------------------------------------------------------------
 
 
+def _vec3(name: str, v: Any) -> np.ndarray:
+    return np.asarray(_checks.array(name, v, (3,), convert=False), dtype=float)
+
+
 def rope_rest_positions(
     num_points: int,
     segment_length: float,
     start: Sequence[float] = (0.0, 0.0, 0.0),
     direction: Sequence[float] = (1.0, 0.0, 0.0),
 ) -> np.ndarray:
-    """(P, 3) positions of a straight rope: ``num_points`` nodes ``segment_length`` apart."""
-    if int(num_points) < 2:
-        raise ValueError(f"num_points: expected an integer >= 2, got {num_points}")
-    if not segment_length > 0:
-        raise ValueError(f"segment_length: expected a positive length, got {segment_length}")
-    d = np.asarray(direction, dtype=float)
-    if d.shape != (3,) or np.linalg.norm(d) < 1e-12:
+    """(P, 3) positions of a straight rope: ``num_points`` (>= 2) nodes ``segment_length`` (m)
+    apart, from ``start`` along ``direction`` (normalised)."""
+    n = _checks.integer_setting("num_points", num_points, 2)
+    length = _checks.setting("segment_length", segment_length, 0.0, strict=True)
+    d = _vec3("direction", direction)
+    if np.linalg.norm(d) < 1e-12:
         raise ValueError("direction: expected a non-zero 3-vector")
     d = d / np.linalg.norm(d)
-    s = np.arange(int(num_points))[:, None] * float(segment_length)
-    return np.asarray(start, dtype=float)[None, :] + s * d[None, :]
+    s = np.arange(n)[:, None] * length
+    return _vec3("start", start)[None, :] + s * d[None, :]
 
 
 def rope_edges(num_points: int) -> np.ndarray:
-    """(P - 1, 2) consecutive node pairs of a rope."""
-    i = np.arange(int(num_points) - 1)
+    """(P - 1, 2) consecutive node pairs of a rope of ``num_points`` (>= 2) nodes."""
+    i = np.arange(_checks.integer_setting("num_points", num_points, 2) - 1)
     return np.stack([i, i + 1], axis=1)
 
 
@@ -63,29 +89,31 @@ def cloth_rest_positions(
     size_y: float,
     origin: Sequence[float] = (0.0, 0.0, 0.0),
 ) -> np.ndarray:
-    """(num_x * num_y, 3) grid vertices of a flat cloth in the z = origin[2] plane.
+    """(num_x * num_y, 3) grid vertices of a flat cloth in the z = origin[2] plane (m).
 
     Vertex ``(ix, iy)`` has index ``ix * num_y + iy`` (x-major), spacing ``size / (num - 1)``.
     """
-    if int(num_x) < 2 or int(num_y) < 2:
-        raise ValueError(f"num_x, num_y: expected integers >= 2, got {num_x}, {num_y}")
-    if not (size_x > 0 and size_y > 0):
-        raise ValueError(f"size_x, size_y: expected positive sizes, got {size_x}, {size_y}")
-    xs = np.linspace(0.0, size_x, int(num_x))
-    ys = np.linspace(0.0, size_y, int(num_y))
+    nx = _checks.integer_setting("num_x", num_x, 2)
+    ny = _checks.integer_setting("num_y", num_y, 2)
+    sx = _checks.setting("size_x", size_x, 0.0, strict=True)
+    sy = _checks.setting("size_y", size_y, 0.0, strict=True)
+    xs = np.linspace(0.0, sx, nx)
+    ys = np.linspace(0.0, sy, ny)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     pts = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
-    return pts + np.asarray(origin, dtype=float)[None, :]
+    return pts + _vec3("origin", origin)[None, :]
 
 
 def cloth_edges(num_x: int, num_y: int, diagonals: bool = False) -> np.ndarray:
     """Structural grid edges (and shear diagonals if asked) of :func:`cloth_rest_positions`."""
-    idx = np.arange(num_x * num_y).reshape(num_x, num_y)
+    nx = _checks.integer_setting("num_x", num_x, 2)
+    ny = _checks.integer_setting("num_y", num_y, 2)
+    idx = np.arange(nx * ny).reshape(nx, ny)
     e = [
         np.stack([idx[:-1, :].ravel(), idx[1:, :].ravel()], axis=1),
         np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], axis=1),
     ]
-    if diagonals:
+    if _checks.boolean("diagonals", diagonals):
         e.append(np.stack([idx[:-1, :-1].ravel(), idx[1:, 1:].ravel()], axis=1))
         e.append(np.stack([idx[1:, :-1].ravel(), idx[:-1, 1:].ravel()], axis=1))
     return np.concatenate(e, axis=0)
@@ -93,10 +121,10 @@ def cloth_edges(num_x: int, num_y: int, diagonals: bool = False) -> np.ndarray:
 
 def euclidean_rest_distances(rest_positions: Any) -> np.ndarray:
     """(P, P) rest distances of a straight rope or a flat cloth (geodesic = Euclidean)."""
-    x = np.asarray(rest_positions, dtype=float)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"rest_positions: expected shape (P, 3), got {x.shape}")
-    return np.sqrt(np.maximum(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1), 0.0))
+    x = np.asarray(
+        _checks.array("rest_positions", rest_positions, ("P", 3), convert=False), dtype=float
+    )
+    return np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1))
 
 
 def _edge_graph(x: np.ndarray, e: np.ndarray) -> scipy.sparse.csr_matrix:
@@ -105,16 +133,23 @@ def _edge_graph(x: np.ndarray, e: np.ndarray) -> scipy.sparse.csr_matrix:
     return scipy.sparse.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(len(x), len(x))).tocsr()
 
 
-def mesh_rest_distances(rest_positions: Any, edges: Any) -> np.ndarray:
-    """(P, P) geodesic rest distances: shortest paths along the rest mesh's edges."""
-    x = np.asarray(rest_positions, dtype=float)
+def _edges(edges: Any, num_points: int) -> np.ndarray:
     e = np.asarray(edges)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"rest_positions: expected shape (P, 3), got {x.shape}")
     if e.ndim != 2 or e.shape[1] != 2 or not np.issubdtype(e.dtype, np.integer):
         raise ValueError(f"edges: expected an integer array of shape (E, 2), got {e.shape}")
-    if e.size and (e.min() < 0 or e.max() >= len(x)):
-        raise ValueError(f"edges: indices must lie in [0, {len(x)})")
+    if e.size and (e.min() < 0 or e.max() >= num_points):
+        raise ValueError(f"edges: indices must lie in [0, {num_points})")
+    if e.size and np.any(e[:, 0] == e[:, 1]):
+        raise ValueError("edges: an edge joins a point to itself")
+    return e
+
+
+def mesh_rest_distances(rest_positions: Any, edges: Any) -> np.ndarray:
+    """(P, P) geodesic rest distances: shortest paths along the rest mesh's edges (m)."""
+    x = np.asarray(
+        _checks.array("rest_positions", rest_positions, ("P", 3), convert=False), dtype=float
+    )
+    e = _edges(edges, len(x))
     dist = scipy.sparse.csgraph.shortest_path(_edge_graph(x, e), method="D", directed=False)
     if not np.all(np.isfinite(dist)):
         raise ValueError("edges: the rest mesh is not connected (some geodesic distances are inf)")
@@ -128,33 +163,34 @@ def mesh_rest_distances(rest_positions: Any, edges: Any) -> np.ndarray:
 
 def grasp_from_indices(num_points: int, indices_per_gripper: Sequence[Sequence[int]]) -> np.ndarray:
     """(G, P) bool grasp matrix from one list of held point indices per gripper."""
-    g = np.zeros((len(indices_per_gripper), int(num_points)), dtype=bool)
+    n = _checks.integer_setting("num_points", num_points, 1)
+    if isinstance(indices_per_gripper, (str, bytes)) or len(indices_per_gripper) == 0:
+        raise ValueError("indices_per_gripper: expected one list of point indices per gripper")
+    g = np.zeros((len(indices_per_gripper), n), dtype=bool)
     for k, held in enumerate(indices_per_gripper):
-        idx = np.atleast_1d(np.asarray(held, dtype=int))
+        idx = np.atleast_1d(np.asarray(held))
         if idx.size == 0:
             raise ValueError(f"indices_per_gripper: gripper {k} holds no point")
-        if idx.min() < 0 or idx.max() >= num_points:
-            raise ValueError(
-                f"indices_per_gripper: gripper {k} has indices outside [0, {num_points})"
-            )
+        if not np.issubdtype(idx.dtype, np.integer):
+            raise ValueError(f"indices_per_gripper: gripper {k} has non-integer indices")
+        if idx.min() < 0 or idx.max() >= n:
+            raise ValueError(f"indices_per_gripper: gripper {k} has indices outside [0, {n})")
         g[k, idx] = True
     return g
 
 
 def grasp_from_radius(points: Any, gripper_pos: Any, radius: float) -> np.ndarray:
     """(G, P) bool: every point within ``radius`` of each gripper centre (the paper's cloth grasp)."""
-    p = np.asarray(points, dtype=float)
-    x = np.asarray(gripper_pos, dtype=float)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"points: expected shape (P, 3), got {p.shape}")
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"gripper_pos: expected shape (G, 3), got {x.shape}")
-    if not radius > 0:
-        raise ValueError(f"radius: expected a positive radius, got {radius}")
-    g = np.linalg.norm(p[None, :, :] - x[:, None, :], axis=-1) <= radius
+    dims: dict[str, int] = {}
+    p = np.asarray(_checks.array("points", points, ("P", 3), dims, convert=False), dtype=float)
+    x = np.asarray(
+        _checks.array("gripper_pos", gripper_pos, ("G", 3), dims, convert=False), dtype=float
+    )
+    r = _checks.setting("radius", radius, 0.0, strict=True)
+    g = np.linalg.norm(p[None, :, :] - x[:, None, :], axis=-1) <= r
     empty = np.flatnonzero(~g.any(axis=1))
     if empty.size:
-        raise ValueError(f"radius: gripper {int(empty[0])} holds no point within {radius} m")
+        raise ValueError(f"radius: gripper {int(empty[0])} holds no point within {r} m")
     return g
 
 
@@ -192,44 +228,117 @@ def grasp_geometry(rest_distances: Float[Array, "P P"], grasp: Bool[Array, "G P"
 # Stretch ratio (Eq. 11)
 # ----------------------------------------------------------------------------------------------
 
+# Default temperature of :func:`soft_stretch_ratio` (dimensionless, in units of the ratio): the
+# log-sum-exp exceeds the true maximum by at most T log(P^2) (0.015 for a 1500-point cloth).
+SOFT_STRETCH_TEMPERATURE = 1e-3
+
+
+def _pair_ratios(
+    p: Float[Array, "P 3"], rest: Float[Array, "P P"], idx: Int[Array, " C"]
+) -> tuple[Float[Array, "C P"], Bool[Array, "C P"]]:
+    """|p_i - p_j| / rest[i, j] for the rows ``idx`` (-1 = padding) and the mask of real pairs.
+
+    Differences before squares: exact in float32 far from the origin, and the gradient of the
+    distance is 0 (not NaN) for coincident points (safe norm); the diagonal (rest = 0) is masked.
+    """
+    valid = idx >= 0
+    i = jnp.where(valid, idx, 0)
+    d = safe_norm(p[i][:, None, :] - p[None, :, :])
+    r = rest[i]
+    ok = valid[:, None] & (r > 0)
+    return jnp.where(ok, d / jnp.where(ok, r, 1.0), 0.0), ok
+
+
+def _row_blocks(num: int, chunk: int) -> Int[Array, "B C"]:
+    chunk = max(1, min(int(chunk), num))
+    pad = (-num) % chunk
+    return jnp.pad(jnp.arange(num), (0, pad), constant_values=-1).reshape(-1, chunk)
+
 
 def stretch_ratio_core(
     points: Float[Array, "P 3"], rest_distances: Float[Array, "P P"], chunk: int = 256
 ) -> Float[Array, ""]:
-    """max_{i != j, rest > 0} |p_i - p_j| / rest[i, j], computed ``chunk`` rows at a time.
+    """max_{i != j} |p_i - p_j| / rest[i, j] (Eq. 11), ``chunk`` rows at a time (pure, no checks).
 
-    Memory is O(chunk * P), so a 1500-point cloth never builds a (P, P, 3) difference tensor.
+    Memory is O(chunk * P). The gradient is the subgradient of the maximum that JAX defines
+    (the ratio's gradient at the maximising pair, shared equally between tied pairs); it is
+    finite everywhere, also at rest (every neighbour pair tied at 1) and for coincident points.
     """
     p = jnp.asarray(points)
-    rest = jnp.asarray(rest_distances, dtype=p.dtype)
-    num = p.shape[0]
-    chunk = max(1, min(int(chunk), num))
-    pad = (-num) % chunk
-    rows = jnp.pad(jnp.arange(num), (0, pad), constant_values=-1).reshape(-1, chunk)
-    sq = jnp.sum(p * p, axis=1)
+    rest = jnp.asarray(rest_distances).astype(p.dtype)
+    blocks = _row_blocks(p.shape[0], chunk)
+    return jnp.max(jax.lax.map(lambda idx: jnp.max(_pair_ratios(p, rest, idx)[0]), blocks))
+
+
+def soft_stretch_ratio_core(
+    points: Float[Array, "P 3"],
+    rest_distances: Float[Array, "P P"],
+    temperature: float = SOFT_STRETCH_TEMPERATURE,
+    chunk: int = 256,
+) -> Float[Array, ""]:
+    """Smooth maximum of the pair ratios: ``T log sum exp(ratio / T)`` over pairs i != j (pure).
+
+    An upper bound of :func:`stretch_ratio_core` by at most ``T log(P (P - 1))``, with a smooth
+    gradient (a softmax-weighted mix of the pairs' gradients): for penalties and planners.
+    """
+    p = jnp.asarray(points)
+    rest = jnp.asarray(rest_distances).astype(p.dtype)
+    t = jnp.asarray(temperature, p.dtype)
+    blocks = _row_blocks(p.shape[0], chunk)
+    # Shift by the exact maximum (no gradient needed through the shift: it cancels).
+    top = jax.lax.stop_gradient(stretch_ratio_core(p, rest, chunk))
 
     def block(idx: Int[Array, " C"]) -> Float[Array, ""]:
-        valid = idx >= 0
-        i = jnp.where(valid, idx, 0)
-        # |pi - pj|^2 = |pi|^2 + |pj|^2 - 2 pi.pj: one (C, P) matrix product per block.
-        d2 = sq[i][:, None] + sq[None, :] - 2.0 * (p[i] @ p.T)
-        d = jnp.sqrt(jnp.maximum(d2, 0.0))
-        r = rest[i]
-        ok = valid[:, None] & (r > 0) & (i[:, None] != jnp.arange(num)[None, :])
-        return jnp.max(jnp.where(ok, d / jnp.where(ok, r, 1.0), 0.0))
+        ratio, ok = _pair_ratios(p, rest, idx)
+        return jnp.sum(jnp.where(ok, jnp.exp((ratio - top) / t), 0.0))
 
-    return jnp.max(jax.lax.map(block, rows))
+    return top + t * jnp.log(jnp.sum(jax.lax.map(block, blocks)))
 
 
 _stretch_ratio_jit = jax.jit(stretch_ratio_core, static_argnames=("chunk",))
+_soft_stretch_ratio_jit = jax.jit(soft_stretch_ratio_core, static_argnames=("chunk",))
 
 
-def stretch_ratio(points: Any, rest_distances: Any, chunk: int = 256) -> jax.Array:
-    """Stretch ratio gamma of Eq. 11: the largest ratio of current to rest distance over pairs."""
+def _stretch_inputs(points: Any, rest_distances: Any, chunk: Any) -> tuple[Any, Any, int]:
     dims: dict[str, int] = {}
     p = _checks.array("points", points, ("P", 3), dims)
     r = _checks.rest_distances("rest_distances", rest_distances, dims)
-    return _stretch_ratio_jit(p, r, chunk=chunk)
+    c = _checks.integer_setting("chunk", chunk, 1)
+    if dims["P"] < 2:
+        raise ValueError(f"points: expected at least 2 points, got {dims['P']}")
+    return p, r, c
+
+
+def stretch_ratio(points: Any, rest_distances: Any, chunk: int = 256) -> jax.Array:
+    """Stretch ratio gamma of Eq. 11: the largest ratio of current to rest distance over pairs.
+
+    Args:
+        points: (P, 3) current positions (m).
+        rest_distances: (P, P) geodesic rest distances (m), symmetric, zero only on the diagonal.
+        chunk: rows per block (memory O(chunk * P)); an integer >= 1.
+
+    Returns:
+        A scalar in the dtype of ``points``. Differentiable (see :func:`stretch_ratio_core`);
+        works under ``jit``/``vmap``/``grad`` (value checks step aside when traced).
+    """
+    p, r, c = _stretch_inputs(points, rest_distances, chunk)
+    return _stretch_ratio_jit(p, r, chunk=c)
+
+
+def soft_stretch_ratio(
+    points: Any,
+    rest_distances: Any,
+    temperature: float = SOFT_STRETCH_TEMPERATURE,
+    chunk: int = 256,
+) -> jax.Array:
+    """Log-sum-exp smooth maximum of the pair ratios (see :func:`soft_stretch_ratio_core`).
+
+    ``temperature`` > 0 (ratio units): the result exceeds Eq. 11's gamma by at most
+    ``temperature * log(P (P - 1))``.
+    """
+    p, r, c = _stretch_inputs(points, rest_distances, chunk)
+    t = _checks.setting("temperature", temperature, 0.0, strict=True)
+    return _soft_stretch_ratio_jit(p, r, t, chunk=c)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -266,22 +375,23 @@ def stretching_pairs(
     segment: the neighbour is the vertex (other than I_g) nearest to the point ``edge_length``
     along it. ``edge_length`` defaults to the smallest non-zero rest distance.
     """
-    x = np.asarray(rest_positions, dtype=float)
-    rest = np.asarray(rest_distances, dtype=float)
-    g = np.asarray(grasp, dtype=bool)
-    num_g, num_p = g.shape
-    if x.shape != (num_p, 3) or rest.shape != (num_p, num_p):
-        raise ValueError(
-            f"rest_positions, rest_distances: expected shapes ({num_p}, 3) and ({num_p}, {num_p}), "
-            f"got {x.shape} and {rest.shape}"
-        )
+    dims: dict[str, int] = {}
+    x = np.asarray(_checks.array("rest_positions", rest_positions, ("P", 3), dims, convert=False))
+    rest = np.asarray(_checks.rest_distances("rest_distances", rest_distances, dims))
+    g = np.asarray(_checks.grasp("grasp", grasp, dims))
+    num_g = g.shape[0]  # one gripper: no pairs (M = 0)
+    if edge_length is not None:
+        edge_length = _checks.setting("edge_length", edge_length, 0.0, strict=True)
     if edge_length is None:
         pos = rest[rest > 0]
         edge_length = float(pos.min()) if pos.size else 0.0
     predecessors = None
     if edges is not None:
         _, predecessors = scipy.sparse.csgraph.shortest_path(
-            _edge_graph(x, np.asarray(edges)), method="D", directed=False, return_predecessors=True
+            _edge_graph(x, _edges(edges, len(x))),
+            method="D",
+            directed=False,
+            return_predecessors=True,
         )
     rows: list[tuple[int, int, int, int]] = []
     for a in range(num_g):
@@ -313,6 +423,38 @@ def stretching_pairs(
         anchor=jnp.asarray(arr[:, 2]),
         neighbour=jnp.asarray(arr[:, 3]),
     )
+
+
+def check_pairs(pairs: StretchingPairs, grasp: Any) -> None:
+    """Cross-check ``pairs`` against an object's (G, P) grasp: indices in range, every anchor
+    held by its gripper. Raises ``ValueError`` naming ``pairs`` (pairs from another object)."""
+    if not isinstance(pairs, StretchingPairs):
+        raise ValueError(f"pairs: expected StretchingPairs, got {type(pairs).__name__}")
+    g = np.asarray(grasp, dtype=bool)
+    num_g, num_p = g.shape
+    cols = {f: np.asarray(getattr(pairs, f)) for f in ("gripper", "other", "anchor", "neighbour")}
+    m = cols["gripper"].shape
+    if any(c.shape != m or c.ndim != 1 for c in cols.values()):
+        raise ValueError("pairs: expected four index vectors of one length (M,)")
+    if m[0] != num_g * (num_g - 1):
+        raise ValueError(
+            f"pairs: expected {num_g * (num_g - 1)} ordered gripper pairs for G = {num_g} "
+            f"grippers, got {m[0]} (pairs built for another object?)"
+        )
+    for f, limit in (("gripper", num_g), ("other", num_g), ("anchor", num_p), ("neighbour", num_p)):
+        c = cols[f]
+        if c.size and (c.min() < 0 or c.max() >= limit):
+            raise ValueError(
+                f"pairs.{f}: indices must lie in [0, {limit}) for this object, got "
+                f"[{int(c.min())}, {int(c.max())}] (pairs built for another object?)"
+            )
+    if np.any(cols["gripper"] == cols["other"]):
+        raise ValueError("pairs: a pair joins a gripper with itself")
+    if not np.all(g[cols["gripper"], cols["anchor"]]):
+        raise ValueError(
+            "pairs.anchor: every anchor must be a point held by its gripper in this object's grasp "
+            "(pairs built for another object?)"
+        )
 
 
 def stretching_avoidance_vectors(

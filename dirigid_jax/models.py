@@ -28,10 +28,29 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from dirigid_jax import _checks
-from dirigid_jax._math import safe_norm
+from dirigid_jax._math import cast_floats, safe_norm
 from dirigid_jax._pytree import is_host_value, pytree_dataclass
 from dirigid_jax.geometry import HELD_DISTANCE, GraspGeometry, grasp_geometry
 from dirigid_jax.obstacles import as_primitives, project_velocities
+from dirigid_jax.options import Layout, resolve
+
+__all__ = [
+    "DIRECTION_EPS",
+    "DeformableObject",
+    "DiminishingRigidity",
+    "DirectionalRigidity",
+    "Model",
+    "ObjectState",
+    "batch_predict",
+    "check_state",
+    "diminishing_jacobian_of",
+    "diminishing_rigidity_jacobian",
+    "directional_rigidity_jacobian",
+    "directional_terms",
+    "point_velocities",
+    "predict",
+    "predict_velocities",
+]
 
 # DESIGN §4: the direction cosine is taken as 1 when |d| or |v| is at most this (metres, m/s).
 DIRECTION_EPS = 1e-6
@@ -39,7 +58,11 @@ DIRECTION_EPS = 1e-6
 
 @pytree_dataclass
 class DeformableObject:
-    """Static description of a grasped object: rest distances, grasp and grasp geometry."""
+    """Static description of a grasped object: rest distances, grasp and grasp geometry.
+
+    Build it with :meth:`create`, which validates its arguments and computes c(i, g), rho and
+    theta once (DESIGN §3-4 conventions; see ``docs/conventions.md``).
+    """
 
     rest_distances: Float[Array, "P P"]
     grasp: Bool[Array, "G P"]
@@ -47,7 +70,13 @@ class DeformableObject:
 
     @staticmethod
     def create(rest_distances: Any, grasp: Any) -> DeformableObject:
-        """Validate ``rest_distances`` (P, P) and ``grasp`` (G, P) and compute c, rho, theta."""
+        """Validate and describe an object.
+
+        Args:
+            rest_distances: (P, P) geodesic rest distances (m): symmetric, zero diagonal,
+                positive between distinct points.
+            grasp: (G, P) bool, the points each gripper holds (every gripper holds >= 1 point).
+        """
         dims: dict[str, int] = {}
         rest = _checks.rest_distances("rest_distances", rest_distances, dims)
         g = _checks.grasp("grasp", grasp, dims)
@@ -64,7 +93,11 @@ class DeformableObject:
 
 @pytree_dataclass
 class ObjectState:
-    """Changing state: sensed points (P, 3), gripper positions (G, 3) and rotations (G, 3, 3)."""
+    """Changing state: sensed points (P, 3), gripper positions (G, 3) and rotations (G, 3, 3).
+
+    ``gripper_rot[g]`` has the gripper's axes as columns, in the world frame. Build it with
+    :meth:`create` (validating) or directly from arrays inside jitted code.
+    """
 
     points: Float[Array, "P 3"]
     gripper_pos: Float[Array, "G 3"]
@@ -72,6 +105,7 @@ class ObjectState:
 
     @staticmethod
     def create(points: Any, gripper_pos: Any, gripper_rot: Any) -> ObjectState:
+        """Validate shapes (always) and values (finite, proper rotations; when concrete)."""
         dims: dict[str, int] = {}
         p = _checks.array("points", points, ("P", 3), dims)
         x = _checks.array("gripper_pos", gripper_pos, ("G", 3), dims)
@@ -81,12 +115,19 @@ class ObjectState:
 
 
 def _param(name: str, x: Any) -> Any:
-    return _checks.scalar(name, x, minimum=0.0) if is_host_value(x) else x
+    # Host values become arrays; concrete JAX arrays are checked too (negative or NaN rejected);
+    # tracers (fitting under grad) pass unchecked.
+    return _checks.scalar(name, x, minimum=0.0, convert=is_host_value(x))
 
 
 @pytree_dataclass
 class DirectionalRigidity:
-    """Parameters of the directional-rigidity model (non-negative). Defaults: controller runs."""
+    """Parameters of the directional-rigidity model (Eq. 8), all >= 0.
+
+    Defaults are the paper's controller experiments: k_g = 4 (motion reducing tension),
+    k_D = 10 (slackness), k_r = 20 1/m (rotation). The model-accuracy runs used k_r = 10.
+    A pytree: parameters can be traced, differentiated and fitted.
+    """
 
     k_g: Float[Array, ""] = 4.0  # type: ignore[assignment]
     k_D: Float[Array, ""] = 10.0  # type: ignore[assignment]
@@ -99,7 +140,10 @@ class DirectionalRigidity:
 
 @pytree_dataclass
 class DiminishingRigidity:
-    """Parameters of the diminishing-rigidity benchmark (non-negative). Rope 10, cloth 14."""
+    """Parameters of the diminishing-rigidity benchmark (Berenson 2013), all >= 0 (1/m).
+
+    The authors' defaults: 10 for rope, 14 for cloth (k_trans = k_rot).
+    """
 
     k_trans: Float[Array, ""] = 10.0  # type: ignore[assignment]
     k_rot: Float[Array, ""] = 10.0  # type: ignore[assignment]
@@ -195,24 +239,34 @@ def _per_gripper_velocities(
     return out
 
 
+def _working(params: Model, obj: DeformableObject, state: ObjectState, twist: Array, extra: Any):
+    """Cast everything floating to the dtype of the points (the library's dtype policy)."""
+    dtype = jnp.asarray(state.points).dtype
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.asarray(0.0).dtype
+    return cast_floats((params, obj.geometry, state, jnp.asarray(twist), extra), dtype)
+
+
 def point_velocities(
     params: Model,
     obj: DeformableObject,
     state: ObjectState,
     twist: Float[Array, "G 6"],
-    layout: str = "fused",
+    layout: Layout | str = Layout.FUSED,
 ) -> Float[Array, "P 3"]:
-    """Model point velocities J(q, qdot, P) qdot without obstacles (no validation).
+    """Model point velocities J(q, qdot, P) qdot without obstacles (pure, no validation).
 
     ``layout`` only changes how the same formulas are laid out for XLA: ``"fused"`` (one twist,
     lowest latency) or ``"per_gripper"`` (the layout :func:`batch_predict` maps over candidates).
+    Computes in the dtype of ``state.points``.
     """
     _check_model(params)
-    if layout == "fused":
+    lay = resolve(Layout, layout, "layout")
+    params, geometry, state, twist, _ = _working(params, obj, state, twist, None)
+    obj = DeformableObject(rest_distances=obj.rest_distances, grasp=obj.grasp, geometry=geometry)
+    if lay is Layout.FUSED:
         return _fused_velocities(params, obj, state, twist)
-    if layout == "per_gripper":
-        return _per_gripper_velocities(params, obj, state, twist)
-    raise ValueError(f"layout: expected 'fused' or 'per_gripper', got {layout!r}")
+    return _per_gripper_velocities(params, obj, state, twist)
 
 
 def predict_velocities(
@@ -222,16 +276,22 @@ def predict_velocities(
     twist: Float[Array, "G 6"],
     obstacles: Any = None,
     dt: Any = 0.01,
-    layout: str = "fused",
+    layout: Layout | str = Layout.FUSED,
 ) -> Float[Array, "P 3"]:
-    """phi(q, qdot, P, O): model velocities followed by the Eq. 9 obstacle projection (pure)."""
+    """phi(q, qdot, P, O) of Eq. 5: model velocities, then the Eq. 9 obstacle projection.
+
+    The pure core of :func:`predict` (no validation; compose it freely with ``jit``, ``vmap``
+    and ``grad``). ``dt`` (s) is the step over which Eq. 9 looks for obstacle entries.
+    """
     pdot = point_velocities(params, obj, state, twist, layout)
-    if as_primitives(obstacles):
-        pdot = project_velocities(state.points, pdot, obstacles, dt)
+    prims = as_primitives(obstacles)
+    if prims:
+        prims, step = cast_floats((prims, dt), pdot.dtype)
+        pdot = project_velocities(state.points.astype(pdot.dtype), pdot, prims, step)
     return pdot
 
 
-def _with_check(fn: Any) -> Any:
+def _checked(fn: Any) -> Any:
     """For JAX-array twists: the finiteness check rides along in the same compiled call (no extra
     dispatch, one scalar back); host (NumPy) twists are checked with NumPy before the call."""
 
@@ -242,49 +302,62 @@ def _with_check(fn: Any) -> Any:
 
 
 def _batched(params, obj, state, twists, obstacles, dt):  # type: ignore[no-untyped-def]
-    one = lambda t: predict_velocities(params, obj, state, t, obstacles, dt, "per_gripper")  # noqa: E731
+    def one(t: Array) -> Array:
+        return predict_velocities(params, obj, state, t, obstacles, dt, Layout.PER_GRIPPER)
+
     return jax.vmap(one)(twists)
 
 
-_predict_jit = jax.jit(predict_velocities)
-_predict_checked_jit = _with_check(predict_velocities)
+_predict_jit = jax.jit(predict_velocities, static_argnames=("layout",))
+_predict_checked_jit = _checked(predict_velocities)
 _batch_predict_jit = jax.jit(_batched)
-_batch_predict_checked_jit = _with_check(_batched)
+_batch_predict_checked_jit = _checked(_batched)
 
 
 def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any:
+    """Call the jitted core, raising ``ValueError`` for a non-finite concrete twist.
+
+    NumPy twists are checked on the host before the call. A concrete JAX twist is checked
+    inside the same compiled call. Inside an outer ``jit``/``vmap`` the check steps aside.
+    """
+    params, obj, state, *rest = args
     if isinstance(t, np.ndarray):
         if not np.all(np.isfinite(t)):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
-        return plain(args[0], args[1], args[2], t, *args[3:])
-    out, ok = checked(args[0], args[1], args[2], t, *args[3:])
-    if not bool(ok):
+        return plain(params, obj, state, t, *rest)
+    out, ok = checked(params, obj, state, t, *rest)
+    if not isinstance(ok, jax.core.Tracer) and not bool(ok):
         raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return out
 
 
 def _twist(name: str, twist: Any, num_grippers: int, batch: bool = False) -> Any:
+    """Shape check (always) and reshape (6G,) -> (G, 6); values are checked by the caller."""
     lead = 1 if batch else 0
-    t = twist if hasattr(twist, "shape") else np.asarray(twist)
-    if tuple(t.shape[lead:]) == (6 * num_grippers,):
+    if twist is None or isinstance(twist, (str, bytes)):
+        raise ValueError(f"{name}: expected an array of twists, got {twist!r}")
+    t = twist if hasattr(twist, "shape") and hasattr(twist, "dtype") else np.asarray(twist)
+    want = f"{'(N, ' if batch else '('}G, 6) with G = {num_grippers}"
+    if np.dtype(t.dtype).kind not in "fiu":
+        raise ValueError(f"{name}: expected a real array of shape {want}, got dtype {t.dtype}")
+    if tuple(t.shape[lead:]) == (6 * num_grippers,) and len(t.shape) == lead + 1:
         t = t.reshape((*t.shape[:lead], num_grippers, 6))
-    want = ("N",) * lead + (num_grippers, 6)
-    if len(t.shape) != len(want) or tuple(t.shape[lead:]) != (num_grippers, 6):
+    if len(t.shape) != lead + 2 or tuple(t.shape[lead:]) != (num_grippers, 6):
         raise ValueError(
-            f"{name}: expected shape {'(N, ' if batch else '('}G, 6) with G = {num_grippers} "
-            f"(or {'(N, ' if batch else '('}6G,)), got {tuple(t.shape)}"
+            f"{name}: expected shape {want} (or {'(N, ' if batch else '('}6G,)), "
+            f"got {tuple(t.shape)}"
         )
-    if isinstance(t, np.ndarray) and not np.issubdtype(t.dtype, np.floating):
+    if batch and t.shape[0] == 0:
+        raise ValueError(f"{name}: expected at least one candidate, got shape {tuple(t.shape)}")
+    if isinstance(t, np.ndarray) and t.dtype.kind != "f":
         t = t.astype(float)
     return t
 
 
 def _dt(dt: Any) -> Any:
-    if isinstance(dt, (int, float)):
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt: expected a number > 0, got {dt}")
-        return float(dt)
-    return _checks.scalar("dt", dt, strict=True)
+    if isinstance(dt, float) and dt > 0 and dt != float("inf"):
+        return dt  # the common case, without a NumPy round trip
+    return _checks.scalar("dt", dt, minimum=0.0, strict=True, convert=False)
 
 
 def _check_model(params: Any) -> None:
@@ -295,20 +368,29 @@ def _check_model(params: Any) -> None:
         )
 
 
-def _check_state(obj: DeformableObject, state: ObjectState) -> None:
-    """Shape checks only (cheap); values were validated by ``ObjectState.create``."""
+def check_state(obj: Any, state: Any) -> None:
+    """Cross-check a state against an object: (P, 3) points and G gripper poses (shapes only;
+    values were validated by :meth:`ObjectState.create`)."""
     if not isinstance(obj, DeformableObject):
         raise ValueError(f"obj: expected a DeformableObject, got {type(obj).__name__}")
     if not isinstance(state, ObjectState):
         raise ValueError(f"state: expected an ObjectState, got {type(state).__name__}")
-    num_p, num_g = obj.num_points, obj.num_grippers
-    for name, arr, want in (
-        ("state.points", state.points, (num_p, 3)),
-        ("state.gripper_pos", state.gripper_pos, (num_g, 3)),
-        ("state.gripper_rot", state.gripper_rot, (num_g, 3, 3)),
-    ):
-        if tuple(jnp.shape(arr)) != want:
-            raise ValueError(f"{name}: expected shape {want} for this object, got {jnp.shape(arr)}")
+    num_p, num_g = obj.rest_distances.shape[0], obj.grasp.shape[0]
+    if state.points.shape != (num_p, 3):
+        raise ValueError(
+            f"state.points: expected shape ({num_p}, 3) for this object of {num_p} points, "
+            f"got {tuple(state.points.shape)}"
+        )
+    if state.gripper_pos.shape != (num_g, 3):
+        raise ValueError(
+            f"state.gripper_pos: expected shape ({num_g}, 3) for this object's {num_g} grippers, "
+            f"got {tuple(state.gripper_pos.shape)}"
+        )
+    if state.gripper_rot.shape != (num_g, 3, 3):
+        raise ValueError(
+            f"state.gripper_rot: expected shape ({num_g}, 3, 3) for this object's {num_g} "
+            f"grippers, got {tuple(state.gripper_rot.shape)}"
+        )
 
 
 def predict(
@@ -319,10 +401,26 @@ def predict(
     obstacles: Any = None,
     dt: float = 0.01,
 ) -> Float[Array, "P 3"]:
-    """Predicted point velocities (P, 3) for one gripper twist (G, 6) or (6G,)."""
+    """Predicted point velocities (P, 3), m/s, for one gripper motion (Eq. 5 with Eq. 9).
+
+    Args:
+        params: :class:`DirectionalRigidity` (the new model) or :class:`DiminishingRigidity`.
+        obj: the object (:meth:`DeformableObject.create`).
+        state: current points and gripper poses (:meth:`ObjectState.create`).
+        twist: (G, 6) or (6G,): per gripper ``[v (m/s, world frame), omega (rad/s, gripper
+            frame)]``.
+        obstacles: None, a primitive, a :class:`~dirigid_jax.obstacles.Union` or a sequence of
+            them: the surfaces the points' centres may not cross (Eq. 9).
+        dt: step (s) over which the obstacle projection looks ahead.
+
+    Returns:
+        (P, 3) in the dtype of ``state.points``. Works unchanged under ``jax.jit``,
+        ``jax.vmap`` (over any array argument) and ``jax.grad``; value checks (NaN, inf) run
+        when the twist is concrete and step aside when it is traced.
+    """
     _check_model(params)
-    _check_state(obj, state)
-    t = _twist("twist", twist, obj.num_grippers)
+    check_state(obj, state)
+    t = _twist("twist", twist, obj.grasp.shape[0])
     as_primitives(obstacles)
     return _run_checked(
         "twist", _predict_jit, _predict_checked_jit, t, params, obj, state, obstacles, _dt(dt)
@@ -337,10 +435,14 @@ def batch_predict(
     obstacles: Any = None,
     dt: float = 0.01,
 ) -> Float[Array, "N P 3"]:
-    """Predicted point velocities (N, P, 3) for N candidate twists (N, G, 6), one jitted vmap."""
+    """Predicted point velocities (N, P, 3) for N candidate twists (N, G, 6), one jitted vmap.
+
+    Same arguments and conventions as :func:`predict`; ``twists`` may also be (N, 6G). For
+    scores without the (N, P, 3) array, see :mod:`dirigid_jax.scoring`.
+    """
     _check_model(params)
-    _check_state(obj, state)
-    t = _twist("twists", twists, obj.num_grippers, batch=True)
+    check_state(obj, state)
+    t = _twist("twists", twists, obj.grasp.shape[0], batch=True)
     as_primitives(obstacles)
     return _run_checked(
         "twists",
@@ -388,6 +490,9 @@ def _directional_jacobian(
     k_d: Array,
     k_r: Array,
 ) -> Array:
+    rest, pos, rot, twist, k_g, k_d, k_r = cast_floats(
+        (rest, pos, rot, twist, k_g, k_d, k_r), points.dtype
+    )
     geo = grasp_geometry(rest, grasp)
     state = ObjectState(points=points, gripper_pos=pos, gripper_rot=rot)
     params = DirectionalRigidity(k_g=k_g, k_D=k_d, k_r=k_r)
@@ -402,6 +507,8 @@ def diminishing_jacobian_of(
     params: DiminishingRigidity, obj: DeformableObject, state: ObjectState
 ) -> Float[Array, "3P 6G"]:
     """The (3P, 6G) diminishing-rigidity Jacobian from the pytrees (pure, no validation)."""
+    params, geometry, state, _, _ = _working(params, obj, state, jnp.zeros(()), None)
+    obj = DeformableObject(rest_distances=obj.rest_distances, grasp=obj.grasp, geometry=geometry)
     wt = jnp.exp(-params.k_trans * obj.geometry.rho)
     wr = jnp.exp(-params.k_rot * obj.geometry.rho)
     return _assemble(wt, wr[..., None, None] * _rotation_columns(state))
@@ -411,6 +518,7 @@ def diminishing_jacobian_of(
 def _diminishing_jacobian(
     points: Array, rest: Array, grasp: Array, pos: Array, rot: Array, k_t: Array, k_rot: Array
 ) -> Array:
+    rest, pos, rot, k_t, k_rot = cast_floats((rest, pos, rot, k_t, k_rot), points.dtype)
     obj = DeformableObject(rest_distances=rest, grasp=grasp, geometry=grasp_geometry(rest, grasp))
     state = ObjectState(points=points, gripper_pos=pos, gripper_rot=rot)
     return diminishing_jacobian_of(DiminishingRigidity(k_trans=k_t, k_rot=k_rot), obj, state)

@@ -31,6 +31,21 @@ from dirigid_jax import _checks
 from dirigid_jax._math import safe_norm, safe_normalize, safe_sqrt
 from dirigid_jax._pytree import is_concrete, is_host_value, pytree_dataclass
 
+__all__ = [
+    "Box",
+    "Capsule",
+    "Cylinder",
+    "Obstacle",
+    "Plane",
+    "Sphere",
+    "Union",
+    "as_primitives",
+    "distance_and_normal",
+    "project_onto_obstacles",
+    "project_velocities",
+    "union",
+]
+
 Vec3 = Float[Array, "3"]
 Scalar = Float[Array, ""]
 
@@ -70,15 +85,13 @@ def _cylinder_side_entry(
 
 
 def _as3(name: str, x: Any) -> Any:
-    if is_host_value(x):
-        return _checks.array(name, x, (3,))
-    return x
+    """A 3-vector: host values become JAX arrays; concrete values are checked (finite)."""
+    return _checks.array(name, x, (3,), convert=is_host_value(x))
 
 
-def _as_scalar(name: str, x: Any, *, positive: bool = True) -> Any:
-    if is_host_value(x):
-        return _checks.scalar(name, x, minimum=0.0, strict=positive)
-    return x
+def _as_scalar(name: str, x: Any) -> Any:
+    """A positive scalar (radius, half length): checked when concrete, also as a JAX array."""
+    return _checks.scalar(name, x, minimum=0.0, strict=True, convert=is_host_value(x))
 
 
 class Obstacle(Protocol):
@@ -249,15 +262,14 @@ class Box(_Primitive):
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _as3("Box.center", self.center))
         he = _as3("Box.half_extents", self.half_extents)
-        if is_concrete(he) and bool(np.any(np.asarray(he) <= 0)):
+        if is_concrete(he) and not bool(np.all(np.asarray(he) > 0)):
             raise ValueError("Box.half_extents: expected three positive numbers")
         object.__setattr__(self, "half_extents", he)
         rotation = self.rotation
         if rotation is None:
             rotation = np.eye(3)
-        if is_host_value(rotation):
-            rotation = _checks.array("Box.rotation", rotation, (3, 3))
-            _checks.rotations("Box.rotation", rotation)
+        rotation = _checks.array("Box.rotation", rotation, (3, 3), convert=is_host_value(rotation))
+        _checks.rotations("Box.rotation", rotation)
         object.__setattr__(self, "rotation", rotation)
 
     def sdf(self, x: Vec3) -> Scalar:
@@ -283,6 +295,7 @@ class Box(_Primitive):
 
 
 Primitive = TypingUnion[Sphere, Plane, Capsule, Cylinder, Box]
+_PRIMITIVE_TYPES = (Sphere, Plane, Capsule, Cylinder, Box)
 
 
 @pytree_dataclass
@@ -293,11 +306,24 @@ class Union(_Primitive):
 
     def __post_init__(self) -> None:
         prims = self.primitives
-        if isinstance(prims, (list, tuple)):
-            flat: list[Any] = []
-            for p in prims:
-                flat.extend(p.primitives if isinstance(p, Union) else [p])
-            object.__setattr__(self, "primitives", tuple(flat))
+        if not isinstance(prims, (list, tuple)):
+            raise ValueError(
+                f"Union.primitives: expected a tuple of primitives, got {type(prims).__name__}"
+            )
+        flat: list[Any] = []
+        for k, p in enumerate(prims):
+            if isinstance(p, Union):
+                flat.extend(p.primitives)
+            elif isinstance(p, _PRIMITIVE_TYPES):
+                flat.append(p)
+            else:
+                raise ValueError(
+                    f"Union.primitives[{k}]: expected a Sphere, Plane, Box, Capsule, Cylinder or "
+                    f"Union, got {type(p).__name__}"
+                )
+        if not flat:
+            raise ValueError("Union.primitives: expected at least one primitive")
+        object.__setattr__(self, "primitives", tuple(flat))
 
     def sdf(self, x: Vec3) -> Scalar:
         return jnp.min(jnp.stack([p.sdf(x) for p in self.primitives]))
@@ -331,7 +357,7 @@ def as_primitives(obstacles: Any) -> tuple[Primitive, ...]:
         for o in obstacles:
             out.extend(as_primitives(o))
         return tuple(out)
-    if isinstance(obstacles, (Sphere, Plane, Capsule, Cylinder, Box)):
+    if isinstance(obstacles, _PRIMITIVE_TYPES):
         return (obstacles,)
     raise ValueError(
         "obstacles: expected None, a primitive (Sphere, Plane, Box, Capsule, Cylinder), a Union or "

@@ -1,24 +1,27 @@
 """Nearest feasible twist: ``argmin |x - x0|^2  s.t.  x in C`` -- the one solver boundary.
 
-Two backends behind :func:`project`:
+Two backends (:class:`~dirigid_jax.options.Backend`) behind :func:`project`:
 
 * ``"clarabel"``: Clarabel's direct API (an SOCP with one non-negative cone for the collision
-  half-spaces, one second-order cone for the velocity ball, one per stretching cone). A
+  half-spaces, one second-order cone per velocity ball, one per stretching cone). A
   :class:`ClarabelProjector` keeps a persistent solver per cone structure; while the constraints
   stay the same (every projection of one controller call) it only updates ``q``. Its
-  interior-point answer is refined by :func:`polish` (Newton steps on the active set's KKT system). It runs on the host; inside ``jit`` it is reached through
-  :func:`jax.pure_callback` (:func:`project_clarabel_in_jit`) -- the documented jit boundary.
-* ``"jax"``: Dykstra's alternating projections onto the ball, the half-spaces and the cones, a
+  interior-point answer is refined by :func:`polish` (Newton steps on the active set's KKT
+  system). It runs on the host; inside ``jit`` it is reached through :func:`jax.pure_callback`
+  (:func:`project_clarabel_in_jit`) -- the documented jit boundary.
+* ``"jax"``: Dykstra's alternating projections onto the balls, the half-spaces and the cones, a
   bounded number of sweeps, entirely in ``jit``. If it does not reach the tolerance it reports
   so and falls back to Clarabel through the same callback (status ``FALLBACK``).
 
-Solver status is data (:class:`Status`, an ``int32`` in the result), never an exception. An empty
-feasible set gives ``INFEASIBLE`` and the safe command x = 0.
+Solver status is data (:class:`~dirigid_jax.results.Status`, an ``int32`` in the result), never
+an exception. An empty feasible set gives ``INFEASIBLE`` and the safe command x = 0.
+
+The persistent solvers are a cache, not state that changes answers: a solver is reused only for
+the very same constraint data (then only the linear cost changes), and rebuilt otherwise.
 """
 
 from __future__ import annotations
 
-import enum
 import threading
 from typing import Any
 
@@ -27,11 +30,28 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float
 
+from dirigid_jax import _checks
 from dirigid_jax._math import safe_norm, safe_normalize
-from dirigid_jax._pytree import pytree_dataclass
 from dirigid_jax.constraints import ConstraintSet, max_violation
+from dirigid_jax.options import Backend, VelocityBound, resolve
+from dirigid_jax.results import ProjectionResult, Status
+
+__all__ = [
+    "DEFAULT_PROJECTOR",
+    "DYKSTRA_STEP_TOL",
+    "DYKSTRA_SWEEPS",
+    "FEASIBILITY_TOL",
+    "LOOP_PROJECTOR",
+    "ClarabelProjector",
+    "polish",
+    "project",
+    "project_clarabel_host",
+    "project_clarabel_in_jit",
+    "project_dykstra",
+    "project_in_jit",
+]
 
 # Feasibility tolerance of a projection (velocity units, m/s or rad/s). Clarabel is run at
 # 1e-14 gap/feasibility tolerances (an interior-point solution of a strongly convex QP is
@@ -42,19 +62,11 @@ DYKSTRA_SWEEPS = 500
 DYKSTRA_STEP_TOL = 1e-11
 
 
-class Status(enum.IntEnum):
-    SOLVED = 0  # projection found (or x0 already feasible)
-    INFEASIBLE = 1  # C is empty: the safe command x = 0 is returned
-    NOT_CONVERGED = 2  # iteration cap reached without the tolerance
-    FALLBACK = 3  # Dykstra did not converge; Clarabel solved it
-    SOLVER_ERROR = 4  # numerical failure: x = 0 returned
-
-
-@pytree_dataclass
-class ProjectionResult:
-    x: Float[Array, " n"]
-    status: Int[Array, ""]
-    iterations: Int[Array, ""]
+def _balls(n: int, per_gripper: bool) -> list[np.ndarray]:
+    """Column index sets of the velocity balls: one per gripper's 6-vector, or all of x."""
+    if per_gripper:
+        return [np.arange(6 * g, 6 * g + 6) for g in range(n // 6)]
+    return [np.arange(n)]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -70,25 +82,31 @@ def _problem(
     cone_g: np.ndarray,
     cone_u: np.ndarray,
     cone_cos: float,
+    per_gripper: bool,
 ) -> tuple[scipy.sparse.csc_matrix, np.ndarray, np.ndarray, list[Any]]:
     """Clarabel data: A (explicit sparsity pattern), b, q and the cones."""
     n = x0.shape[0]
     h = a.shape[0]
     m = cone_g.shape[0]
-    rows = h + (n + 1) + 4 * m
+    balls = _balls(n, per_gripper)
+    ball_rows = sum(len(cols) + 1 for cols in balls)
+    rows = h + ball_rows + 4 * m
     dense = np.zeros((rows, n))
     mask = np.zeros((rows, n), dtype=bool)
     bb = np.zeros(rows)
     dense[:h] = a
     mask[:h] = True
     bb[:h] = b
-    # Ball: s = [r; x] in SOC(n + 1)  <=>  A = [0; -I], b = [r; 0].
-    bb[h] = radius
-    dense[h + 1 : h + 1 + n] = -np.eye(n)
-    mask[h + 1 : h + 1 + n] = np.eye(n, dtype=bool)
+    # Each ball: s = [r; x_B] in SOC(|B| + 1)  <=>  A = [0; -I_B], b = [r; 0].
+    r0 = h
+    for cols in balls:
+        bb[r0] = radius
+        dense[r0 + 1 + np.arange(len(cols)), cols] = -1.0
+        mask[r0 + 1 + np.arange(len(cols)), cols] = True
+        r0 += len(cols) + 1
     # Cones: s = [u . v_g; s_s v_g] in SOC(4)  <=>  s_s |v_g| <= u . v_g.
     for k in range(m):
-        r0 = h + n + 1 + 4 * k
+        r0 = h + ball_rows + 4 * k
         cols = 6 * int(cone_g[k]) + np.arange(3)
         dense[r0, cols] = -cone_u[k]
         mask[r0, cols] = True
@@ -102,7 +120,7 @@ def _problem(
     cones: list[Any] = []
     if h:
         cones.append(clarabel.NonnegativeConeT(h))
-    cones.append(clarabel.SecondOrderConeT(n + 1))
+    cones.extend(clarabel.SecondOrderConeT(len(cols) + 1) for cols in balls)
     cones.extend(clarabel.SecondOrderConeT(4) for _ in range(m))
     return amat, bb, -x0, cones
 
@@ -132,6 +150,11 @@ class ClarabelProjector:
         self._settings.iterative_refinement_abstol = 1e-15
         self.solves = 0
 
+    @property
+    def cached_structures(self) -> int:
+        """How many cone structures have a persistent solver (the cache's size)."""
+        return len(self._solvers)
+
     def solve(
         self,
         x0: Any,
@@ -142,7 +165,9 @@ class ClarabelProjector:
         cone_u: Any,
         cone_cos: float,
         cone_active: bool,
+        per_gripper: bool = True,
     ) -> tuple[np.ndarray, int, int]:
+        """Project ``x0`` (n,) onto C given as raw arrays; returns (x, status, iterations)."""
         x0 = np.asarray(x0, dtype=float)
         n = x0.shape[0]
         a = np.asarray(a, dtype=float).reshape(-1, n)
@@ -158,7 +183,7 @@ class ClarabelProjector:
         # A half-space that excludes the whole ball: C is empty (cheap exact test).
         if a.shape[0] and np.any(b < -np.linalg.norm(a, axis=1) * float(radius)):
             return np.zeros(n), int(Status.INFEASIBLE), 0
-        key = (n, a.shape[0], *map(int, cg))
+        key = (n, a.shape[0], bool(per_gripper), *map(int, cg))
         raw = (float(radius), a, b, cu, float(cone_cos))
         with self._lock:
             cached = self._solvers.get(key)
@@ -169,7 +194,9 @@ class ClarabelProjector:
             else:
                 # New constraints: a fresh solver. Updating A and b in place (Clarabel 0.11)
                 # converged to solutions 1e-6 off the true projection; updating q alone did not.
-                amat, bb, q, cones = _problem(x0, float(radius), a, b, cg, cu, float(cone_cos))
+                amat, bb, q, cones = _problem(
+                    x0, float(radius), a, b, cg, cu, float(cone_cos), bool(per_gripper)
+                )
                 p = scipy.sparse.identity(n, format="csc")
                 solver = clarabel.DefaultSolver(p, q, amat, bb, cones, self._settings)
                 self._solvers[key] = (solver, (raw[0], a.copy(), b.copy(), cu.copy(), raw[4]))
@@ -179,7 +206,7 @@ class ClarabelProjector:
         x = np.asarray(sol.x, dtype=float)
         if status in ("Solved", "AlmostSolved"):
             if self.polish:
-                x = polish(x0, x, float(radius), a, b, cg, cu, float(cone_cos))
+                x = polish(x0, x, float(radius), a, b, cg, cu, float(cone_cos), per_gripper)
             return x, int(Status.SOLVED), int(sol.iterations)
         if "Infeasible" in status and "Dual" not in status:
             return np.zeros(n), int(Status.INFEASIBLE), int(sol.iterations)
@@ -196,15 +223,27 @@ def _constraint_terms(
     cg: np.ndarray,
     cu: np.ndarray,
     cos: float,
+    per_gripper: bool,
 ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray | None]]:
-    """Values g_k(x) (<= 0 feasible), gradients and Hessians (None = 0) of every constraint."""
+    """Values g_k(x) (<= 0 feasible), gradients and Hessians (None = 0) of every constraint.
+
+    Order: the velocity balls, the half-spaces, the cones (as :func:`constraints.violations`).
+    """
     n = x.shape[0]
     vals, grads, hess = [], [], []
-    nx = float(np.linalg.norm(x))
-    vals.append(nx - radius)
-    xh = x / nx if nx > 0 else np.zeros(n)
-    grads.append(xh)
-    hess.append((np.eye(n) - np.outer(xh, xh)) / nx if nx > 0 else None)
+    for cols in _balls(n, per_gripper):
+        xb = x[cols]
+        nx = float(np.linalg.norm(xb))
+        vals.append(nx - radius)
+        gb = np.zeros(n)
+        hb = None
+        if nx > 0:
+            xh = xb / nx
+            gb[cols] = xh
+            hb = np.zeros((n, n))
+            hb[np.ix_(cols, cols)] = (np.eye(len(cols)) - np.outer(xh, xh)) / nx
+        grads.append(gb)
+        hess.append(hb)
     for h in range(a.shape[0]):
         vals.append(float(a[h] @ x - b[h]))
         grads.append(a[h])
@@ -236,6 +275,7 @@ def polish(
     cg: np.ndarray,
     cu: np.ndarray,
     cos: float,
+    per_gripper: bool = True,
     iterations: int = 6,
 ) -> np.ndarray:
     """Refine an interior-point projection with Newton steps on the KKT system of its active set.
@@ -246,21 +286,24 @@ def polish(
     farther from x0; otherwise (apex of a cone, degenerate active set) the input is returned.
     """
     n = x.shape[0]
-    vals, grads, _ = _constraint_terms(x, radius, a, b, cg, cu, cos)
+    nballs = len(_balls(n, per_gripper))
+    vals, grads, _ = _constraint_terms(x, radius, a, b, cg, cu, cos, per_gripper)
     active = np.flatnonzero(vals > -1e-6 * max(radius, 1.0))
     if active.size == 0 or active.size >= n:
         return x
     for k in active:
-        if k > a.shape[0]:  # a cone: its Hessian is singular at the apex
-            v = x[6 * int(cg[k - 1 - a.shape[0]]) : 6 * int(cg[k - 1 - a.shape[0]]) + 3]
-            if np.linalg.norm(v) < 1e-8:
+        if k < nballs and vals[k] + radius < 1e-8:  # a ball at its centre: no normal
+            return x
+        if k >= nballs + a.shape[0]:  # a cone: its Hessian is singular at the apex
+            g = int(cg[k - nballs - a.shape[0]])
+            if np.linalg.norm(x[6 * g : 6 * g + 3]) < 1e-8:
                 return x
     jac = np.stack([grads[k] for k in active])
     lam, *_ = np.linalg.lstsq(jac.T, -(x - x0), rcond=None)
     y = x.copy()
     try:
         for _ in range(iterations):
-            vals, grads, hess = _constraint_terms(y, radius, a, b, cg, cu, cos)
+            vals, grads, hess = _constraint_terms(y, radius, a, b, cg, cu, cos, per_gripper)
             jac = np.stack([grads[k] for k in active])
             hmat = np.eye(n)
             for w, k in zip(lam, active, strict=True):
@@ -275,7 +318,7 @@ def polish(
                 break
     except np.linalg.LinAlgError:
         return x
-    vals, _, _ = _constraint_terms(y, radius, a, b, cg, cu, cos)
+    vals, _, _ = _constraint_terms(y, radius, a, b, cg, cu, cos, per_gripper)
     ok = (
         np.all(np.isfinite(y))
         and vals.max() <= 1e-13
@@ -297,7 +340,15 @@ def _same(old: tuple[Any, ...], new: tuple[Any, ...]) -> bool:
     )
 
 
+# The persistent-solver caches. DEFAULT_PROJECTOR polishes every answer (public project());
+# LOOP_PROJECTOR does not: inside the controller's loop a projection only has to be feasible (the
+# interior point guarantees it) and near-optimal; the polish would cost ~0.2 ms for 1e-6 in x.
 DEFAULT_PROJECTOR = ClarabelProjector()
+LOOP_PROJECTOR = ClarabelProjector(polish=False)
+
+
+def _host_args(c: ConstraintSet) -> tuple[Any, ...]:
+    return (c.radius, c.halfspace_normal, c.halfspace_offset, c.cone_gripper, c.cone_axis)
 
 
 def project_clarabel_host(
@@ -307,28 +358,36 @@ def project_clarabel_host(
     proj = projector or DEFAULT_PROJECTOR
     x, status, it = proj.solve(
         x0,
-        c.radius,
-        c.halfspace_normal,
-        c.halfspace_offset,
-        c.cone_gripper,
-        c.cone_axis,
+        *_host_args(c),
         c.cone_cos,
         bool(c.cone_active),
+        c.bound is VelocityBound.PER_GRIPPER,
     )
+    dtype = jnp.asarray(x0).dtype
     return ProjectionResult(
-        jnp.asarray(x), jnp.asarray(status, jnp.int32), jnp.asarray(it, jnp.int32)
+        jnp.asarray(x, dtype), jnp.asarray(status, jnp.int32), jnp.asarray(it, jnp.int32)
     )
 
 
 def project_clarabel_in_jit(
-    x0: Float[Array, " n"], c: ConstraintSet, projector: ClarabelProjector | None = None
+    x0: Float[Array, " n"],
+    c: ConstraintSet,
+    projector: ClarabelProjector | None = None,
+    needed: Any = True,
 ) -> ProjectionResult:
-    """The jit boundary: Clarabel reached through ``jax.pure_callback`` from traced code."""
+    """The jit boundary: Clarabel reached through ``jax.pure_callback`` from traced code.
+
+    ``needed`` (a traced bool) lets the host skip the solve: under ``vmap`` both branches of a
+    ``lax.cond`` run, so the Dykstra fallback passes whether it is really needed.
+    """
     proj = projector or DEFAULT_PROJECTOR
     cos = c.cone_cos
+    per_gripper = c.bound is VelocityBound.PER_GRIPPER
 
-    def host(x0, radius, a, b, cg, cu, active):  # type: ignore[no-untyped-def]
-        x, status, it = proj.solve(x0, radius, a, b, cg, cu, cos, bool(active))
+    def host(x0, radius, a, b, cg, cu, active, need):  # type: ignore[no-untyped-def]
+        if not bool(need):
+            return np.zeros_like(np.asarray(x0)), np.int32(Status.SOLVED), np.int32(0)
+        x, status, it = proj.solve(x0, radius, a, b, cg, cu, cos, bool(active), per_gripper)
         return x.astype(np.asarray(x0).dtype), np.int32(status), np.int32(it)
 
     shapes = (
@@ -340,12 +399,9 @@ def project_clarabel_in_jit(
         host,
         shapes,
         x0,
-        c.radius,
-        c.halfspace_normal,
-        c.halfspace_offset,
-        c.cone_gripper,
-        c.cone_axis,
+        *_host_args(c),
         c.cone_active,
+        jnp.asarray(needed),
         vmap_method="sequential",
     )
     return ProjectionResult(x, status, it)
@@ -356,9 +412,13 @@ def project_clarabel_in_jit(
 # ----------------------------------------------------------------------------------------------
 
 
-def _proj_ball(x: Array, radius: Array) -> Array:
-    n = safe_norm(x)
-    return jnp.where(n > radius, x * (radius / jnp.where(n > 0, n, 1.0)), x)
+def _proj_balls(x: Array, radius: Array, c: ConstraintSet) -> Array:
+    """Projection onto the velocity balls: per gripper's 6-vector, or the whole vector (exact:
+    the per-gripper balls act on disjoint coordinates)."""
+    blocks = x.reshape(c.num_balls, -1)
+    n = safe_norm(blocks)[:, None]
+    out = jnp.where(n > radius, blocks * (radius / jnp.where(n > 0, n, 1.0)), blocks)
+    return out.reshape(x.shape)
 
 
 def _proj_halfspace(x: Array, a: Array, b: Array) -> Array:
@@ -380,6 +440,15 @@ def _proj_cone(v: Array, u: Array, cos: float) -> Array:
     return jnp.where(inside, v, out)
 
 
+def _empty(c: ConstraintSet) -> Array:
+    """Exact emptiness test for the common case: a half-space that excludes its gripper's ball
+    (each half-space acts on one gripper's v, whose ball has the same radius in both modes)."""
+    if not c.halfspace_normal.shape[0]:
+        return jnp.asarray(False)
+    norms = safe_norm(c.halfspace_normal)
+    return jnp.any(c.halfspace_offset < -norms * c.radius)
+
+
 def project_dykstra(
     x0: Float[Array, " n"],
     c: ConstraintSet,
@@ -391,16 +460,20 @@ def project_dykstra(
     num_m = c.cone_gripper.shape[0]
     num_sets = 1 + num_h + num_m
     n = x0.shape[0]
+    dtype = x0.dtype
+    radius = c.radius.astype(dtype)
 
     def one_set(k: int, x: Array) -> Array:
         if k == 0:
-            return _proj_ball(x, c.radius)
+            return _proj_balls(x, radius, c)
         if k <= num_h:
-            return _proj_halfspace(x, c.halfspace_normal[k - 1], c.halfspace_offset[k - 1])
+            return _proj_halfspace(
+                x, c.halfspace_normal[k - 1].astype(dtype), c.halfspace_offset[k - 1].astype(dtype)
+            )
         m = k - 1 - num_h
         g = c.cone_gripper[m]
         v = jax.lax.dynamic_slice(x, (6 * g,), (3,))
-        pv = _proj_cone(v, c.cone_axis[m], c.cone_cos)
+        pv = _proj_cone(v, c.cone_axis[m].astype(dtype), c.cone_cos)
         return jnp.where(c.cone_active, jax.lax.dynamic_update_slice(x, pv, (6 * g,)), x)
 
     def sweep(state):  # type: ignore[no-untyped-def]
@@ -417,22 +490,25 @@ def project_dykstra(
         step = safe_norm(x - x_start) + jnp.sum(safe_norm(new - incr))
         return x, new, it + 1, step
 
+    # float32 cannot resolve 1e-11 steps: scale the stopping tolerances with the precision.
+    eps_scale = float(jnp.finfo(dtype).eps / jnp.finfo(jnp.float64).eps)
+    step_tol = DYKSTRA_STEP_TOL * max(1.0, eps_scale)
+    feas_tol = tol * max(1.0, eps_scale)
+
     def cond(state):  # type: ignore[no-untyped-def]
         x, _, it, step = state
-        done = (max_violation(x, c) <= tol) & (step <= DYKSTRA_STEP_TOL)
+        done = (max_violation(x, c) <= feas_tol) & (step <= step_tol)
         return (it < sweeps) & ~done
 
     init = (
         x0,
-        jnp.zeros((num_sets, n), x0.dtype),
+        jnp.zeros((num_sets, n), dtype),
         jnp.asarray(0, jnp.int32),
-        jnp.asarray(jnp.inf, x0.dtype),
+        jnp.asarray(jnp.inf, dtype),
     )
     x, _, it, step = jax.lax.while_loop(cond, sweep, init)
-    ok = (max_violation(x, c) <= tol) & (step <= DYKSTRA_STEP_TOL)
-    # Exact emptiness test for the common case: a half-space that excludes the whole ball.
-    norms = safe_norm(c.halfspace_normal)
-    empty = jnp.any(c.halfspace_offset < -norms * c.radius) if num_h else jnp.asarray(False)
+    ok = (max_violation(x, c) <= feas_tol) & (step <= step_tol)
+    empty = _empty(c)
     status = jnp.where(empty, Status.INFEASIBLE, jnp.where(ok, Status.SOLVED, Status.NOT_CONVERGED))
     x = jnp.where(empty, jnp.zeros_like(x), x)
     return ProjectionResult(x, status.astype(jnp.int32), it)
@@ -441,39 +517,51 @@ def project_dykstra(
 def project_in_jit(
     x0: Float[Array, " n"],
     c: ConstraintSet,
-    backend: str = "jax",
+    backend: Backend | str = Backend.JAX,
     projector: ClarabelProjector | None = None,
 ) -> ProjectionResult:
     """Projection usable inside jit: ``"jax"`` (Dykstra, Clarabel fallback) or ``"clarabel"``."""
-    if backend == "clarabel":
+    b = resolve(Backend, backend, "backend")
+    if b is Backend.CLARABEL:
         return project_clarabel_in_jit(x0, c, projector)
-    if backend != "jax":
-        raise ValueError(f"backend: expected 'jax' or 'clarabel', got {backend!r}")
     res = project_dykstra(x0, c)
+    need = res.status == Status.NOT_CONVERGED
 
     def fallback(_: Any) -> ProjectionResult:
-        r = project_clarabel_in_jit(x0, c, projector)
+        r = project_clarabel_in_jit(x0, c, projector, need)
         st = jnp.where(r.status == Status.SOLVED, Status.FALLBACK, r.status).astype(jnp.int32)
         return ProjectionResult(r.x, st, res.iterations + r.iterations)
 
-    return jax.lax.cond(res.status == Status.NOT_CONVERGED, fallback, lambda _: res, None)
+    return jax.lax.cond(need, fallback, lambda _: res, None)
 
 
 def project(
     x0: Any,
     constraints: ConstraintSet,
-    backend: str = "clarabel",
+    backend: Backend | str = Backend.CLARABEL,
     projector: ClarabelProjector | None = None,
 ) -> ProjectionResult:
-    """Nearest point of C to ``x0`` (6G,). Public entry point; see the module docstring."""
-    x = jnp.asarray(x0)
-    if x.shape != (constraints.dim,):
-        raise ValueError(f"x0: expected shape ({constraints.dim},), got {x.shape}")
-    if not bool(jnp.all(jnp.isfinite(x))):
-        raise ValueError("x0: expected finite values, found NaN or inf")
-    if backend == "clarabel":
+    """Nearest point of C to ``x0`` (6G,): ``argmin |x - x0|^2 s.t. x in C``.
+
+    Args:
+        x0: (6G,) stacked twist.
+        constraints: the feasible set (:func:`~dirigid_jax.constraints.build_constraints`).
+        backend: ``"clarabel"`` (default here: Newton-polished, exact to ~1e-8) or ``"jax"``.
+        projector: a :class:`ClarabelProjector` (solver cache); the module default otherwise.
+
+    Returns:
+        :class:`~dirigid_jax.results.ProjectionResult` in the dtype of ``x0``; an empty C gives
+        status ``INFEASIBLE`` and x = 0.
+    """
+    if not isinstance(constraints, ConstraintSet):
+        raise ValueError(f"constraints: expected a ConstraintSet, got {type(constraints).__name__}")
+    b = resolve(Backend, backend, "backend")
+    x = _checks.array("x0", x0, (constraints.dim,))
+    if b is Backend.CLARABEL:
+        if isinstance(x, jax.core.Tracer):
+            return project_clarabel_in_jit(x, constraints, projector or DEFAULT_PROJECTOR)
         return project_clarabel_host(x, constraints, projector)
     return _project_jax_jit(x, constraints)
 
 
-_project_jax_jit = jax.jit(lambda x, c: project_in_jit(x, c, "jax"))
+_project_jax_jit = jax.jit(lambda x, c: project_in_jit(x, c, Backend.JAX))

@@ -14,7 +14,9 @@ import dirigid_jax as dj
 from dirigid_jax import controllers as ctl
 from dirigid_jax import obstacles as ob
 from dirigid_jax.constraints import ConstraintSet, ConstraintSettings, max_violation
-from dirigid_jax.projection import ClarabelProjector, Status, project
+from dirigid_jax.optimize import central_gradient
+from dirigid_jax.projection import ClarabelProjector, project
+from dirigid_jax.results import Status
 from tests import reference as ref
 
 # Every returned command must lie in C within this (velocity units); the projections are solved
@@ -81,7 +83,7 @@ def test_commands_lie_in_feasible_set(seed, stretch, lift):
             assert float(info.objective_end) <= float(info.objective_start) + 1e-15
 
 
-def _random_set(rng, n_grippers=2, cones=True, offset=0.05):
+def _random_set(rng, n_grippers=2, cones=True, offset=0.05, bound=dj.VelocityBound.PER_GRIPPER):
     n = 6 * n_grippers
     normals = rng.standard_normal((n_grippers, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
@@ -102,7 +104,15 @@ def _random_set(rng, n_grippers=2, cones=True, offset=0.05):
         cone_active=jnp.asarray(cones),
         cone_cos=0.4,
         num_grippers=n_grippers,
+        bound=bound,
     )
+
+
+def _ball_blocks(c: ConstraintSet):
+    n = c.dim
+    if c.bound is dj.VelocityBound.PER_GRIPPER:
+        return [slice(6 * g, 6 * g + 6) for g in range(c.num_grippers)]
+    return [slice(0, n)]
 
 
 def _cvxpy_projection(x0, c: ConstraintSet):
@@ -110,7 +120,7 @@ def _cvxpy_projection(x0, c: ConstraintSet):
     n = x0.shape[0]
     x = cp.Variable(n)
     t = cp.Variable()
-    cons = [cp.SOC(cp.Constant(float(c.radius)), x)]
+    cons = [cp.SOC(cp.Constant(float(c.radius)), x[sl]) for sl in _ball_blocks(c)]
     a = np.asarray(c.halfspace_normal)
     b = np.asarray(c.halfspace_offset)
     cons += [a[h] @ x <= b[h] for h in range(a.shape[0])]
@@ -137,16 +147,20 @@ def _multiplier(con):
     return float(np.ravel(d[0] if isinstance(d, list) else d)[0])
 
 
-@pytest.mark.parametrize("seed", range(30))
-def test_projection_backends_match_cvxpy_and_kkt(seed):
+@pytest.mark.parametrize("bound", list(dj.VelocityBound))
+@pytest.mark.parametrize("seed", range(15))
+def test_projection_backends_match_cvxpy_and_kkt(seed, bound):
     rng = np.random.default_rng(seed)
-    c = _random_set(rng, cones=seed % 3 != 0)
+    c = _random_set(rng, cones=seed % 3 != 0, bound=bound)
     x0 = rng.standard_normal(12) * rng.choice([0.05, 0.3, 1.0])
     status, x_ref, cons, dist = _cvxpy_projection(x0, c)
     # "optimal_inaccurate" is cvxpy's name for Clarabel's AlmostSolved at these tight tolerances.
     assert status in ("optimal", "optimal_inaccurate")
-    results = {b: project(x0, c, backend=b) for b in ("clarabel", "jax")}
-    np.testing.assert_allclose(results["jax"].x, results["clarabel"].x, atol=BACKEND_TOL)
+    results = {b: project(x0, c, backend=b) for b in dj.Backend}
+    np.testing.assert_allclose(
+        results[dj.Backend.JAX].x, results[dj.Backend.CLARABEL].x, atol=BACKEND_TOL
+    )
+    balls = _ball_blocks(c)
     for res in results.values():
         assert int(res.status) in (Status.SOLVED, Status.FALLBACK)
         x = np.asarray(res.x)
@@ -156,24 +170,30 @@ def test_projection_backends_match_cvxpy_and_kkt(seed):
         # Epigraph multipliers mu relate to the QP's by lambda = mu * |x - x0| (= t at optimum).
         lam = [dist * _multiplier(k) for k in cons]
         grad = x - x0
-        grad = grad + lam[0] * x / max(np.linalg.norm(x), 1e-300)
-        comp = [lam[0] * (np.linalg.norm(x) - float(c.radius))]
+        comp = []
+        for k, sl in enumerate(balls):
+            xb = np.zeros(12)
+            xb[sl] = x[sl]
+            grad = grad + lam[k] * xb / max(np.linalg.norm(xb), 1e-300)
+            comp.append(lam[k] * (np.linalg.norm(xb) - float(c.radius)))
+        nb = len(balls)
         a, b = np.asarray(c.halfspace_normal), np.asarray(c.halfspace_offset)
         for h in range(a.shape[0]):
-            grad = grad + lam[1 + h] * a[h]
-            comp.append(lam[1 + h] * (a[h] @ x - b[h]))
+            grad = grad + lam[nb + h] * a[h]
+            comp.append(lam[nb + h] * (a[h] @ x - b[h]))
         at_apex = False
         if bool(c.cone_active):
             for m, g in enumerate(np.asarray(c.cone_gripper)):
                 v = x[6 * g : 6 * g + 3]
                 u = np.asarray(c.cone_axis)[m]
                 nv = np.linalg.norm(v)
-                comp.append(lam[1 + a.shape[0] + m] * (c.cone_cos * nv - u @ v))
+                k = nb + a.shape[0] + m
+                comp.append(lam[k] * (c.cone_cos * nv - u @ v))
                 if nv > 1e-7:
                     gv = np.zeros(12)
                     gv[6 * g : 6 * g + 3] = c.cone_cos * v / nv - u
-                    grad = grad + lam[1 + a.shape[0] + m] * gv
-                elif lam[1 + a.shape[0] + m] > 1e-9:
+                    grad = grad + lam[k] * gv
+                elif lam[k] > 1e-9:
                     at_apex = True  # non-smooth point: checked by the variational inequality
         assert min(lam) >= -1e-7
         assert np.abs(comp).max() < 1e-6
@@ -240,8 +260,11 @@ def test_autodiff_gradient_equals_central_differences():
     desired = jnp.asarray(_desired(rng))
     w = jnp.asarray(rng.uniform(0.5, 2.0, P))
 
+    spec = CONTROLLERS["jax"].spec
+
+    @jax.jit
     def f(x):
-        return ctl._objective(dj.DirectionalRigidity(), OBJ, state, OBSTACLES, 0.01, desired, w, x)
+        return dj.controller_objective(spec, state, desired, w, x) ** 2
 
     x = jnp.asarray(0.05 * rng.standard_normal(12))
     g = np.asarray(jax.grad(f)(x))
@@ -250,7 +273,7 @@ def test_autodiff_gradient_equals_central_differences():
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
     # The controller's numerical variant uses the same central differences.
     # Same formula, evaluated in jit vs eagerly: they differ by the FD round-off eps*|f|/h ~ 2e-10.
-    np.testing.assert_allclose(np.asarray(ctl._central_gradient(f, x, h)), fd, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(central_gradient(f, x, h)), fd, rtol=0, atol=1e-9)
 
 
 def test_cones_when_stretched_and_none_when_slack():
@@ -317,9 +340,67 @@ def test_benchmark_controller_equals_damped_least_squares():
         10.0,
         10.0,
     )
-    wm = np.diag(np.repeat(w, 3))
+    # The authors normalise the weights by their maximum before the least squares.
+    wm = np.diag(np.repeat(w / w.max(), 3))
     want = np.linalg.solve(jac.T @ wm @ jac + 1e-3 * np.eye(12), jac.T @ wm @ desired.ravel())
     np.testing.assert_allclose(np.asarray(q).ravel(), want, rtol=1e-9, atol=1e-12)
+
+
+def _authors_correction_in_scaled_world(points, edges, rest_lengths, gamma_s, dt):
+    """Independent loop in the authors' x20 world: lengths scaled by 20, their formula applied
+    there (0.5 * delta' * (p'_j - p'_i) per step, weight 2000 * delta', max per point), then the
+    displacement scaled back to metres and divided by dt; weights divided by 20 like the task's."""
+    s = 20.0
+    pts = np.asarray(points) * s
+    delta_out = np.zeros_like(pts)
+    weight = np.zeros(len(pts))
+    for (i, j), rest in zip(edges, np.asarray(rest_lengths) * s, strict=True):
+        dist = np.linalg.norm(pts[j] - pts[i])
+        if dist > gamma_s * rest:
+            d = dist - rest
+            vec = 0.5 * d * (pts[j] - pts[i])
+            delta_out[i] += vec
+            delta_out[j] -= vec
+            weight[i] = max(weight[i], 2000.0 * d)
+            weight[j] = max(weight[j], 2000.0 * d)
+    return delta_out / s / dt, weight / s
+
+
+def test_benchmark_stretching_correction_equals_the_authors_in_their_world():
+    rng = np.random.default_rng(21)
+    state = _state(rng, 1.3, 0.2)
+    edges = dj.rope_edges(P)
+    rest_lengths = np.linalg.norm(REST_POS[edges[:, 1]] - REST_POS[edges[:, 0]], axis=1)
+    settings = ctl.BenchmarkSettings(gamma_s=1.1)
+    corr, w, n = ctl.stretching_correction(
+        state.points, jnp.asarray(edges), jnp.asarray(rest_lengths), settings
+    )
+    want_c, want_w = _authors_correction_in_scaled_world(
+        state.points, edges, rest_lengths, 1.1, 0.01
+    )
+    assert int(n) > 0
+    np.testing.assert_allclose(np.asarray(corr), want_c, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(w), want_w, rtol=1e-12, atol=1e-12)
+    # Combination: correction + the task's part perpendicular to it, weights summed, max-normalised.
+    task = rng.standard_normal((P, 3))
+    tw = rng.uniform(0.1, 0.3, P)
+    pd, wn = ctl.benchmark_desired_motion(jnp.asarray(task), jnp.asarray(tw), corr, w)
+    for i in range(P):
+        c = want_c[i]
+        perp = task[i] - (task[i] @ c) / (c @ c) * c if c @ c > 0 else task[i]
+        np.testing.assert_allclose(np.asarray(pd[i]), c + perp, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(wn), (tw + want_w) / (tw + want_w).max(), rtol=1e-12)
+
+
+def test_benchmark_clamp_uses_the_authors_weighted_norm():
+    q = jnp.asarray([[0.3, 0.0, 0.0, 0.0, 0.0, 2.0], [0.0, 0.1, 0.0, 10.0, 0.0, 0.0]])
+    out, over = ctl.clamp_weighted(q, 0.2, 1.0 / 400.0)
+    norms = np.sqrt(
+        np.sum(np.asarray(out[:, :3]) ** 2, 1) + (np.linalg.norm(out[:, 3:], axis=1) / 400) ** 2
+    )
+    assert list(np.asarray(over)) == [True, False]
+    np.testing.assert_allclose(norms[0], 0.2, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(q[1]))  # |v|=0.1, |w|/400=0.025
 
 
 def test_benchmark_stretching_correction_and_obstacle_blend():
@@ -329,7 +410,9 @@ def test_benchmark_stretching_correction_and_obstacle_blend():
     q, info = bench(state, np.zeros((P, 3)))
     assert int(info.stretched_edges) > 0
     assert float(np.max(info.severity)) > 0.5
-    assert np.all(np.linalg.norm(np.asarray(q), axis=1) <= 0.2 + 1e-12)
+    qa = np.asarray(q)
+    weighted = np.sqrt(np.sum(qa[:, :3] ** 2, 1) + (np.linalg.norm(qa[:, 3:], axis=1) / 400) ** 2)
+    assert np.all(weighted <= 0.2 + 1e-12)
     # The gripper nearest the table is pushed up, away from it.
     g = int(np.argmax(np.asarray(info.severity)))
     assert float(q[g, 2]) > 0
@@ -366,4 +449,4 @@ def test_persistent_clarabel_solver_is_reused():
     c = _random_set(rng)
     for _ in range(3):
         project(rng.standard_normal(12), c, backend="clarabel", projector=proj)
-    assert proj.solves == 3 and len(proj._solvers) == 1
+    assert proj.solves == 3 and proj.cached_structures == 1
