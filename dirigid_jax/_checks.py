@@ -131,7 +131,7 @@ def scalar(
     convert: bool = True,
 ) -> Any:
     """A real scalar, checked (if concrete) to be finite and >= ``minimum`` (> when ``strict``)."""
-    if x is None or isinstance(x, (str, bytes)) or (isinstance(x, bool)):
+    if x is None or isinstance(x, (str, bytes, bool)):
         raise ValueError(f"{name}: expected a number, got {x!r}")
     if not hasattr(x, "shape"):
         try:

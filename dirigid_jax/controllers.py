@@ -346,9 +346,9 @@ class NewController:
         unknown = set(changes) - set(args)
         if unknown:
             raise ValueError(f"replace: unknown argument(s) {sorted(unknown)}")
-        if "obstacles" in changes and "gripper_obstacles" not in changes:
-            if s.gripper_obstacles == s.obstacles:
-                args["gripper_obstacles"] = None
+        shared = s.gripper_obstacles is s.obstacles
+        if "obstacles" in changes and "gripper_obstacles" not in changes and shared:
+            args["gripper_obstacles"] = None
         args.update(changes)
         return NewController(**args)
 

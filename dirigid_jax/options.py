@@ -16,28 +16,28 @@ __all__ = ["Backend", "Gradient", "Layout", "VelocityBound", "resolve"]
 E = TypeVar("E", bound=enum.Enum)
 
 
-class Backend(str, enum.Enum):
+class Backend(enum.StrEnum):
     """Projection onto the feasible set C (:mod:`dirigid_jax.projection`)."""
 
     JAX = "jax"  # Dykstra's projections inside jit, Clarabel fallback through a host callback
     CLARABEL = "clarabel"  # Clarabel's interior-point SOCP on the host, reached by a callback
 
 
-class Gradient(str, enum.Enum):
+class Gradient(enum.StrEnum):
     """Gradient of the controller objective."""
 
     AUTODIFF = "autodiff"  # exact, jax.grad
     CENTRAL = "central"  # the paper's numerical central differences (2n evaluations)
 
 
-class Layout(str, enum.Enum):
+class Layout(enum.StrEnum):
     """How the model's formulas are laid out for XLA (same numbers either way)."""
 
     FUSED = "fused"  # all grippers on (P, G) arrays: lowest latency for one twist
     PER_GRIPPER = "per_gripper"  # gripper by gripper on (P,) arrays: fastest under vmap
 
 
-class VelocityBound(str, enum.Enum):
+class VelocityBound(enum.StrEnum):
     """How Eq. 1's velocity bound |qdot| dt <= dq_max applies to several grippers."""
 
     PER_GRIPPER = "per_gripper"  # each gripper's 6-vector separately (the authors' code)

@@ -347,7 +347,7 @@ DEFAULT_PROJECTOR = ClarabelProjector()
 LOOP_PROJECTOR = ClarabelProjector(polish=False)
 
 
-def _host_args(c: ConstraintSet) -> tuple[Any, ...]:
+def _host_args(c: ConstraintSet) -> tuple[Any, Any, Any, Any, Any]:
     return (c.radius, c.halfspace_normal, c.halfspace_offset, c.cone_gripper, c.cone_axis)
 
 
