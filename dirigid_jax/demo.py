@@ -16,6 +16,8 @@ import numpy as np
 
 import dirigid_jax as dj
 
+__all__ = ["main", "run"]
+
 
 def _objects() -> dict[str, tuple[np.ndarray, dj.DeformableObject, dj.ObjectState, np.ndarray]]:
     rope = dj.rope_rest_positions(29, 0.02)
