@@ -43,7 +43,7 @@ SYMMETRY_TOLERANCE = 1e-6
 Dim = int | str
 
 
-def _fmt(spec: Sequence[Dim], dims: dict[str, int]) -> str:
+def _fmt(spec: Sequence[Dim], dims: dict[str, Any]) -> str:
     parts = [str(s) if isinstance(s, int) else s for s in spec]
     sym = "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
     if all(isinstance(s, int) or s in dims for s in spec):
@@ -79,6 +79,8 @@ def array(
     """
     if dims is None:
         dims = {}
+    # Which argument bound each symbolic size (named in mismatch messages).
+    sources: dict[str, str] = dims.setdefault("@sources", {})  # type: ignore[arg-type]
     if x is None:
         raise ValueError(f"{name}: expected an array of shape {_fmt(spec, dims)}, got None")
     if not hasattr(x, "shape") or not hasattr(x, "dtype"):
@@ -100,12 +102,14 @@ def array(
                 raise ValueError(f"{name}: expected shape {_fmt(spec, dims)}, got {shape}")
         elif s in dims:
             if size != dims[s]:
+                src = sources.get(s, "an earlier argument")
                 raise ValueError(
-                    f"{name}: expected shape {_fmt(spec, dims)} ({s} = {dims[s]} from an earlier "
-                    f"argument), got {shape}"
+                    f"{name}: expected shape {_fmt(spec, dims)} ({s} = {dims[s]} from {src}), "
+                    f"got {shape}"
                 )
         else:
             dims[s] = size
+            sources[s] = name
     if any(isinstance(s, str) and dims[s] == 0 for s in spec):
         raise ValueError(
             f"{name}: expected a non-empty array of shape {_fmt(spec, dims)}, got {shape}"

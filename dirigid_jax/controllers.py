@@ -216,7 +216,7 @@ _new_control_jit = jax.jit(new_control)
 
 def _motion(obj: DeformableObject, desired: Any, weights: Any) -> tuple[Any, Any]:
     """Validate desired velocities (P, 3) and weights (P,), without eager JAX operations."""
-    dims = {"P": obj.rest_distances.shape[0]}
+    dims: dict[str, Any] = {"P": obj.rest_distances.shape[0], "@sources": {"P": "the object"}}
     pd = _checks.array("desired_velocity", desired, ("P", 3), dims, convert=False)
     if weights is None:
         return pd, np.ones(dims["P"], dtype=np.dtype(pd.dtype))

@@ -50,7 +50,9 @@ def test_predict_under_jit_vmap_grad():
     check_grads(
         lambda t: dj.predict(PARAMS, OBJ, STATE, t, TABLE).sum(), (TWIST,), 1, modes=("rev",)
     )
-    g = jax.grad(lambda k: dj.predict(dj.DirectionalRigidity(k, 10.0, 20.0), OBJ, STATE, TWIST).sum())
+    g = jax.grad(
+        lambda k: dj.predict(dj.DirectionalRigidity(k, 10.0, 20.0), OBJ, STATE, TWIST).sum()
+    )
     assert np.isfinite(float(g(4.0)))
     assert jax.jit(lambda t: dj.batch_predict(PARAMS, OBJ, STATE, t))(twists).shape == (3, P, 3)
 

@@ -92,3 +92,129 @@ def test_jaxtyping_shapes_hold_for_core_functions(rope):
     assert checked_geo(obj.rest_distances, obj.grasp).theta.shape == (8, 2)
     with pytest.raises(TypeCheckError):
         checked_terms(dj.DirectionalRigidity(), obj.geometry, state.points, jnp.zeros((2, 5)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Nonsense that used to be accepted silently, and errors that used to be confusing
+# ----------------------------------------------------------------------------------------------
+
+
+def _rope_obj(n=8, grippers=2):
+    rest_pos = dj.rope_rest_positions(n, 0.02)
+    rest = dj.euclidean_rest_distances(rest_pos)
+    held = [[0], [n - 1]][:grippers]
+    grasp = dj.grasp_from_indices(n, held)
+    return rest_pos, rest, grasp, dj.DeformableObject.create(rest, grasp)
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: dj.OptimizerSettings(max_backtracks=-3), "max_backtracks"),
+        (lambda: dj.OptimizerSettings(fd_step=0.0), "fd_step"),
+        (lambda: dj.OptimizerSettings(max_iterations=2.5), "max_iterations"),
+        (lambda: dj.OptimizerSettings(shrink=1.0), "shrink"),
+        (lambda: dj.OptimizerSettings(gradient="numerical"), "gradient"),
+        (lambda: dj.OptimizerSettings(rel_tol=float("nan")), "rel_tol"),
+        (lambda: dj.ConstraintSettings(s_s=1.0), "s_s"),
+        (lambda: dj.ConstraintSettings(gamma_s=0.9), "gamma_s"),
+        (lambda: dj.ConstraintSettings(l_c="far"), "l_c"),
+        (lambda: dj.ConstraintSettings(velocity_bound="both"), "velocity_bound"),
+        (lambda: dj.BenchmarkSettings(damping=0.0), "damping"),
+        (lambda: dj.BenchmarkSettings(beta_c=-1.0), "beta_c"),
+        (lambda: dj.DirectionalRigidity(k_g=jnp.asarray(-1.0)), "k_g"),
+        (lambda: dj.DirectionalRigidity(k_D=jnp.asarray(np.nan)), "k_D"),
+        (lambda: dj.DiminishingRigidity(k_rot=jnp.asarray(-2.0)), "k_rot"),
+        (lambda: dj.DirectionalRigidity(k_r="big"), "k_r"),
+        (lambda: dj.obstacles.Sphere([0, 0, 0], jnp.asarray(-0.1)), "Sphere.radius"),
+        (lambda: dj.obstacles.Sphere([0, 0, np.nan], 0.1), "Sphere.center"),
+        (lambda: dj.obstacles.Capsule([0, 0, 0], [1, 0, 0], 0.0), "Capsule.radius"),
+        (lambda: dj.obstacles.Cylinder([0, 0, 0], [0, 0, 0], 0.1, 0.1), "Cylinder.axis"),
+        (lambda: dj.obstacles.Box([0, 0, 0], jnp.asarray([0.1, -0.1, 0.1])), "Box.half_extents"),
+        (lambda: dj.obstacles.Plane([0, 0, 0], [0, 0, 0]), "Plane.normal"),
+        (lambda: dj.obstacles.union(1, 2), "Union.primitives"),
+        (lambda: dj.obstacles.union(), "union"),
+        (lambda: dj.rope_rest_positions(2.5, 0.02), "num_points"),
+        (lambda: dj.rope_rest_positions(10, -0.02), "segment_length"),
+        (lambda: dj.cloth_rest_positions(3, 1, 0.1, 0.1), "num_y"),
+        (lambda: dj.grasp_from_indices(5, [[0], [7]]), "indices_per_gripper"),
+        (lambda: dj.grasp_from_indices(5, []), "indices_per_gripper"),
+        (lambda: dj.grasp_from_radius(np.zeros((4, 3)), np.zeros((1, 3)), -1.0), "radius"),
+        (lambda: dj.cloth_edges(3, 3, diagonals="yes"), "diagonals"),
+    ],
+)
+def test_nonsense_settings_and_constructors_are_rejected(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_rest_distances_must_be_a_metric_of_distinct_points():
+    rest_pos, rest, grasp, _ = _rope_obj()
+    lopsided = rest.copy()
+    lopsided[0, 3] += 0.01
+    with pytest.raises(ValueError, match="rest_distances: expected a symmetric"):
+        dj.DeformableObject.create(lopsided, grasp)
+    with pytest.raises(ValueError, match="rest_distances: expected positive distances"):
+        dj.DeformableObject.create(np.zeros_like(rest), grasp)
+    with pytest.raises(ValueError, match="rest_distances: expected a zero diagonal"):
+        dj.DeformableObject.create(rest + np.eye(len(rest)), grasp)
+
+
+def test_stretching_pairs_from_another_object_are_rejected():
+    rest_pos, rest, grasp, obj = _rope_obj(8)
+    _, _, _, other = _rope_obj(12)
+    pairs12 = dj.stretching_pairs(
+        dj.rope_rest_positions(12, 0.02),
+        dj.euclidean_rest_distances(dj.rope_rest_positions(12, 0.02)),
+        dj.grasp_from_indices(12, [[0], [11]]),
+    )
+    with pytest.raises(ValueError, match="pairs"):
+        dj.NewController(obj, pairs12)
+    three = dj.grasp_from_indices(8, [[0], [4], [7]])
+    pairs3 = dj.stretching_pairs(rest_pos, rest, three)
+    with pytest.raises(ValueError, match="pairs: expected 2 ordered gripper pairs"):
+        dj.NewController(obj, pairs3)
+    swapped = dj.StretchingPairs(
+        gripper=jnp.asarray([0, 1]),
+        other=jnp.asarray([1, 0]),
+        anchor=jnp.asarray([7, 0]),  # anchors held by the *other* gripper
+        neighbour=jnp.asarray([6, 1]),
+    )
+    with pytest.raises(ValueError, match="pairs.anchor"):
+        dj.NewController(obj, swapped)
+
+
+def test_states_of_another_object_reach_the_controllers_with_a_clear_error():
+    rest_pos, rest, grasp, obj = _rope_obj(8)
+    pairs = dj.stretching_pairs(rest_pos, rest, grasp)
+    ctrl = dj.NewController(obj, pairs)
+    bench = dj.BenchmarkController(obj, dj.rope_edges(8), rest_pos)
+    wrong_p = dj.ObjectState.create(np.zeros((9, 3)), np.zeros((2, 3)), np.stack([np.eye(3)] * 2))
+    wrong_g = dj.ObjectState.create(np.zeros((8, 3)), np.zeros((1, 3)), np.eye(3)[None])
+    for c in (ctrl, bench):
+        with pytest.raises(ValueError, match=r"state.points: expected shape \(8, 3\)"):
+            c(wrong_p, np.zeros((8, 3)))
+        with pytest.raises(ValueError, match=r"state.gripper_pos: expected shape \(2, 3\)"):
+            c(wrong_g, np.zeros((8, 3)))
+        with pytest.raises(ValueError, match="state: expected an ObjectState"):
+            c("state", np.zeros((8, 3)))
+    with pytest.raises(ValueError, match="dt: expected a number, got None"):
+        dj.predict(
+            dj.DirectionalRigidity(),
+            obj,
+            wrong_g.__class__.create(np.zeros((8, 3)), np.zeros((2, 3)), np.stack([np.eye(3)] * 2)),
+            np.zeros(12),
+            dt=None,
+        )
+    with pytest.raises(ValueError, match="chunk"):
+        dj.stretch_ratio(rest_pos, rest, chunk=0)
+    with pytest.raises(ValueError, match="settings: expected ConstraintSettings"):
+        dj.NewController(obj, pairs, settings=dj.OptimizerSettings())
+    with pytest.raises(ValueError, match="backend"):
+        dj.NewController(obj, pairs, backend="gurobi")
+    with pytest.raises(ValueError, match="warm_start"):
+        ctrl(
+            dj.ObjectState.create(rest_pos, rest_pos[[0, -1]], np.stack([np.eye(3)] * 2)),
+            np.zeros((8, 3)),
+            warm_start=np.zeros(7),
+        )
