@@ -80,11 +80,11 @@ def test_jacobians_stretch_ratio_and_projection_under_transforms():
 
 def test_controllers_jit_and_vmap_over_states_and_desired_motion():
     ctrl = dj.NewController(OBJ, PAIRS, obstacles=TABLE)
-    q, info = ctrl(STATE, DESIRED)
-    qj, infoj = jax.jit(lambda d: ctrl(STATE, d))(DESIRED)
+    q, _info = ctrl(STATE, DESIRED)
+    qj, _infoj = jax.jit(lambda d: ctrl(STATE, d))(DESIRED)
     np.testing.assert_allclose(qj, q, rtol=1e-9, atol=1e-12)
     desired = jnp.stack([DESIRED, -DESIRED, 2 * DESIRED])
-    qs, infos = jax.vmap(lambda d: ctrl(STATE, d))(desired)
+    qs, _infos = jax.vmap(lambda d: ctrl(STATE, d))(desired)
     assert qs.shape == (3, 2, 6)
     for k in range(3):
         qk, _ = ctrl(STATE, desired[k])

@@ -4,7 +4,6 @@ naming the argument; valid inputs give finite outputs."""
 from __future__ import annotations
 
 import re
-
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any

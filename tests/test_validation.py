@@ -149,7 +149,7 @@ def test_nonsense_settings_and_constructors_are_rejected(make, match):
 
 
 def test_rest_distances_must_be_a_metric_of_distinct_points():
-    rest_pos, rest, grasp, _ = _rope_obj()
+    _rest_pos, rest, grasp, _ = _rope_obj()
     lopsided = rest.copy()
     lopsided[0, 3] += 0.01
     with pytest.raises(ValueError, match="rest_distances: expected a symmetric"):
@@ -161,8 +161,8 @@ def test_rest_distances_must_be_a_metric_of_distinct_points():
 
 
 def test_stretching_pairs_from_another_object_are_rejected():
-    rest_pos, rest, grasp, obj = _rope_obj(8)
-    _, _, _, other = _rope_obj(12)
+    rest_pos, rest, _grasp, obj = _rope_obj(8)
+    _, _, _, _other = _rope_obj(12)
     pairs12 = dj.stretching_pairs(
         dj.rope_rest_positions(12, 0.02),
         dj.euclidean_rest_distances(dj.rope_rest_positions(12, 0.02)),
@@ -180,7 +180,7 @@ def test_stretching_pairs_from_another_object_are_rejected():
         anchor=jnp.asarray([7, 0]),  # anchors held by the *other* gripper
         neighbour=jnp.asarray([6, 1]),
     )
-    with pytest.raises(ValueError, match="pairs.anchor"):
+    with pytest.raises(ValueError, match=r"pairs\.anchor"):
         dj.NewController(obj, swapped)
 
 
