@@ -80,7 +80,7 @@ def array(
     if dims is None:
         dims = {}
     # Which argument bound each symbolic size (named in mismatch messages).
-    sources: dict[str, str] = dims.setdefault("@sources", {})  # type: ignore[arg-type]
+    sources: dict[str, str] = dims.setdefault("@sources", {})  # type: ignore[arg-type, assignment]
     if x is None:
         raise ValueError(f"{name}: expected an array of shape {_fmt(spec, dims)}, got None")
     if not hasattr(x, "shape") or not hasattr(x, "dtype"):

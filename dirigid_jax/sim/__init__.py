@@ -1,6 +1,21 @@
-"""MuJoCo ground truth: rope and cloth scenes with free grippers or iiwa-style arms."""
+"""MuJoCo ground truth: rope and cloth scenes with free grippers or iiwa-style arms.
 
-from dirigid_jax.sim.scene import ObjectSpec, Observation, Scene
-from dirigid_jax.sim.scenes import SCENE_NAMES, make_scene
+The only part of dirigid_jax that imports MuJoCo.
+"""
 
-__all__ = ["SCENE_NAMES", "ObjectSpec", "Observation", "Scene", "make_scene"]
+from dirigid_jax.sim.objects import ClothSpec, ObjectSpec, RopeSpec
+from dirigid_jax.sim.scene import Health, Observation, Scene, SceneConfig
+from dirigid_jax.sim.scenes import SCENE_NAMES, make_scene, scene_config
+
+__all__ = [
+    "SCENE_NAMES",
+    "ClothSpec",
+    "Health",
+    "ObjectSpec",
+    "Observation",
+    "RopeSpec",
+    "Scene",
+    "SceneConfig",
+    "make_scene",
+    "scene_config",
+]

@@ -11,6 +11,8 @@ import numpy as np
 
 from dirigid_jax import obstacles as ob
 
+__all__ = ["add_obstacle_geom", "inflate", "table"]
+
 
 def _quat_z_to(axis: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) rotating +z onto ``axis``."""
@@ -80,3 +82,31 @@ def table(
     """A table as a box whose top face is at ``top_center``."""
     c = np.asarray(top_center, dtype=float) - np.array([0.0, 0.0, thickness / 2])
     return ob.Box(c, [half_x, half_y, thickness / 2])
+
+
+def inflate(prim: ob.Sphere | ob.Plane | ob.Box | ob.Capsule | ob.Cylinder, r: float) -> object:
+    """The surface as a point of radius ``r`` (a vertex centre) meets it: ``prim`` grown by ``r``.
+
+    Exact for planes, spheres and capsules (their offset surfaces are of the same kind); for
+    boxes and finite cylinders the grown primitive has sharp edges where the true offset
+    surface is rounded by ``r``, so it is a slightly larger (conservative) solid near edges.
+    """
+    if r < 0:
+        raise ValueError(f"r: expected a non-negative radius, got {r}")
+    if isinstance(prim, ob.Sphere):
+        return ob.Sphere(np.asarray(prim.center), float(prim.radius) + r)
+    if isinstance(prim, ob.Plane):
+        n = np.asarray(prim.normal, dtype=float)
+        return ob.Plane(np.asarray(prim.point) + r * n, n)
+    if isinstance(prim, ob.Box):
+        return ob.Box(np.asarray(prim.center), np.asarray(prim.half_extents) + r, prim.rotation)
+    if isinstance(prim, ob.Capsule):
+        return ob.Capsule(np.asarray(prim.a), np.asarray(prim.b), float(prim.radius) + r)
+    if isinstance(prim, ob.Cylinder):
+        return ob.Cylinder(
+            np.asarray(prim.center),
+            np.asarray(prim.axis),
+            float(prim.radius) + r,
+            float(prim.half_length) + r,
+        )
+    raise ValueError(f"prim: unsupported primitive {type(prim).__name__}")

@@ -1,121 +1,172 @@
-"""A MuJoCo scene of a rope or cloth held by grippers: build, reset, observe, step, save/load.
+"""A MuJoCo scene of a rope or cloth held by grippers: build, settle, observe, step, health.
 
-Constructs, chosen by measurement on MuJoCo 4.0.1 (see the module-level constants):
+Constructs (chosen by measurement on MuJoCo 4.0.1; ``docs/ground_truth.md`` has the figures):
 
-* The object is a ``flexcomp`` (dim=1 rope, dim=2 cloth) with **edge equality** constraints and a
-  stiff ``solref`` (0.004): inextensible to about 1 % at rest, 0.04 ms (rope 29) and 2.2 ms
-  (cloth 20x20) per 2 ms physics step with ``implicitfast``. Elastic flexes (bending rods,
-  elastic2d membranes) need the ``discrete`` integrator and cannot be pinned to mocap bodies;
-  edge equality can, and held points then move exactly with their gripper.
-* Grippers are **mocap bodies** driven kinematically by the commanded twist (or the tool bodies
-  of two iiwa-style arms, see :mod:`dirigid_jax.sim.arms`). Held vertices are *re-pointed* to the
-  gripper body in MjSpec (their generated bodies deleted afterwards), a hard pin: held points
-  stay on their gripper to machine precision while dragging.
+* **Rope**: a 1-D ``flexcomp`` with ``<elasticity>`` (a discrete elastic rod: bending and
+  torsion), inextensible edges (edge equality, solimp 0.999), ``integrator="discrete"``, Newton,
+  5 ms physics steps. Each gripper **clamps** the rope's last two nodes: they are re-pointed into
+  the gripper body (``<pin>`` removes their DOFs and the twist joint of the clamped edge), so the
+  grasp transmits force *and* torque.
+* **Cloth**: a 2-D ``flexcomp`` with an elastic membrane, ``integrator="discrete"``, CG with
+  pyramidal friction cones (MuJoCo then preconditions the flex with a sparse Cholesky factor),
+  10 ms physics steps. Each gripper holds every vertex within the grasp radius rigidly: those
+  vertices are **prescribed** -- their slide DOFs are set to the gripper's pose and twist before
+  every physics step (they are 1000x heavier and gravity-compensated, so within a step they do
+  not move either). MuJoCo rejects elastic flex vertices on mocap bodies; this keeps the flex's
+  vertex bodies simple and the grasp exact.
+* **Grippers** are free-joint bodies driven kinematically (pose and velocity written every
+  physics step from the integrated commanded twist), or the hands of two iiwa-style arms that
+  track the same reference poses by differential IK (:mod:`dirigid_jax.sim.arms`).
+* **Settled starts**: :meth:`Scene.reset` returns a state at rest, reached once by simulating
+  with the grippers still and cached on disk by a hash of the model (``DIRIGID_CACHE``).
+* **One instant per observation**: after the last physics step of a control step the gripper
+  states are set to their reference and kinematics, flex and collision are recomputed, so
+  points, gripper poses and contacts all belong to the same time.
+* **Health** in every observation: stretch ratio (Eq. 11), grasp error, gripper penetration into
+  obstacles, MuJoCo warnings, tear events (stretch ratio above the scene's ``tear_ratio``), and
+  impossible commands (a gripper inside an obstacle) flagged rather than silently run.
 
 The scene is the boundary between MuJoCo and the JAX model: :meth:`Scene.object_state` converts
-an observation to a :class:`dirigid_jax.ObjectState` once.
+an observation to a :class:`dirigid_jax.ObjectState`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from dirigid_jax import geometry
+from dirigid_jax import obstacles as ob
+from dirigid_jax.geometry import StretchingPairs, stretch_ratio_core
 from dirigid_jax.models import DeformableObject, ObjectState
-from dirigid_jax.obstacles import as_primitives
-from dirigid_jax.sim.arms import ArmTracker, add_iiwa
-from dirigid_jax.sim.geoms import add_obstacle_geom
+from dirigid_jax.sim.arms import ArmIK, add_iiwa, arm_names
+from dirigid_jax.sim.geoms import add_obstacle_geom, inflate
+from dirigid_jax.sim.objects import ClothSpec, ObjectSpec, RopeSpec
 
-PHYSICS_DT = 0.002  # s; 5 substeps per 0.01 s control step
-CONTROL_DT = 0.01
-EDGE_SOLREF = 0.004  # s; the default 0.02 let a rope stretch 9-21 %
+__all__ = [
+    "CONTROL_DT",
+    "GRIPPER_RADIUS",
+    "MAX_ANGULAR_SPEED",
+    "MAX_LINEAR_SPEED",
+    "Health",
+    "Observation",
+    "Scene",
+    "SceneConfig",
+    "cache_dir",
+]
+
+CONTROL_DT = 0.01  # s
+ROPE_PHYSICS_DT = 0.005  # s: 2 substeps per control step
+CLOTH_PHYSICS_DT = 0.01  # s: 1 substep
+CLOTH_ITERATIONS = 60  # CG iterations (flex metric solve and constraints); fewer left jitter
+HELD_MASS_FACTOR = 1000.0  # prescribed cloth vertices are this much heavier
+GRIPPER_RADIUS = 0.012  # m, the gripper's own size (for penetration checks)
+# Free (kinematic) grippers are heavy: within a physics step the constraint solve would otherwise
+# move a light gripper instead of the rope (measured: the clamped edge stretched 5.6 % hanging
+# with 10 kg, 0.2 % with 1000 kg).
+GRIPPER_MASS = 1000.0  # kg
+GRIPPER_INERTIA = 10.0  # kg m^2
 # Speeds a step accepts: 5x the controllers' bound (0.2 m/s), far above any sane command.
 MAX_LINEAR_SPEED = 1.0  # m/s
 MAX_ANGULAR_SPEED = 10.0  # rad/s
+SETTLE_SPEED = 2e-3  # m/s: settled when every point is slower than this ...
+SETTLE_HOLD = 0.2  # s: ... for this long
+SETTLE_MAX = 20.0  # s
+SETTLE_DRAG_FACTOR = 10.0  # the air drag is this much stronger while settling
+SIM_VERSION = "3"  # bump when the construction changes (invalidates cached settled states)
+
+
+def cache_dir() -> Path:
+    """Where settled states are cached: ``$DIRIGID_CACHE`` or ``~/.cache/dirigid_jax``."""
+    env = os.environ.get("DIRIGID_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "dirigid_jax"
 
 
 @dataclass(frozen=True)
-class ObjectSpec:
-    """Rope (dim 1) or cloth (dim 2) description in real units."""
+class SceneConfig:
+    """Everything that defines a scene (see :mod:`dirigid_jax.sim.scenes` for the six)."""
 
-    kind: str  # "rope" | "cloth"
-    count: tuple[int, int]  # (nodes, 1) for a rope, (nx, ny) for a cloth
-    size: tuple[float, float]  # rope: (length, radius); cloth: (size_x, size_y)
-    origin: tuple[float, float, float]  # position of vertex 0
-    mass: float = 0.1  # kg, whole object
-    friction: float = 0.8
-    radius: float = 0.01  # collision radius of rope nodes / cloth vertices (m)
-    damping: float = 0.002  # edge damping
-    # Linear drag on every vertex, per unit mass (1/s), standing in for air resistance: without
-    # it a hanging cloth swings like an undamped pendulum (free-edge speeds of 6-7 m/s measured).
-    drag: float = 3.0
-    # Start a cloth hanging from its y = origin[1] edge (an isometric fold of the flat rest
-    # shape) instead of flat, so the settle phase does not begin with a free fall.
-    hang: bool = False
+    name: str
+    obj: ObjectSpec
+    gripper_pos: tuple[tuple[float, float, float], ...]  # initial gripper centres (G, 3)
+    obstacles: tuple[Any, ...]  # contact surfaces as primitives
+    gamma_s: float
+    s_s: float = 0.4
+    grasp_radius: float = 0.03  # cloth: every vertex within this of a gripper centre is held
+    tear_ratio: float | None = None  # stretch ratio flagged as a tear (default 1.2 gamma_s)
+    arms: bool = False
+    arm_bases: tuple[tuple[tuple[float, float, float], float], ...] = ()  # (pos, yaw) per arm
+    pedestal_bottom: float = 0.0
+    floor: float | None = None  # z of a ground plane, if any
 
-    def initial_positions(self) -> np.ndarray:
-        rest = self.rest_positions()
-        if not self.hang:
-            return rest
-        y0, z0 = self.origin[1], self.origin[2]
-        out = rest.copy()
-        out[:, 1] = y0
-        out[:, 2] = z0 - (rest[:, 1] - y0)
+
+@dataclass
+class Health:
+    """How physical the last step was. Flags never stop a run; experiments record them."""
+
+    stretch_ratio: float  # Eq. 11 over all pairs
+    grasp_error: float  # m, largest distance of a held point from where its gripper holds it
+    gripper_penetration: np.ndarray  # (G,) m, depth of the gripper centre in an obstacle (> 0: in)
+    warnings: dict[str, int] = field(default_factory=dict)  # new MuJoCo warnings this step
+    tear: bool = False  # stretch ratio above the scene's tear ratio
+    impossible: bool = False  # a gripper was driven into an obstacle
+    clipped: bool = False  # the command was clipped (arm joint limits, or speed limits)
+    ik_error: float = 0.0  # m, hand pose error of the arms' IK (0 for free grippers)
+
+    def flags(self) -> list[str]:
+        out = [f"warning:{k}" for k in self.warnings]
+        for name in ("tear", "impossible", "clipped"):
+            if getattr(self, name):
+                out.append(name)
         return out
 
-    def rest_positions(self) -> np.ndarray:
-        if self.kind == "rope":
-            n = self.count[0]
-            return geometry.rope_rest_positions(n, self.size[0] / (n - 1), start=self.origin)
-        nx, ny = self.count
-        return geometry.cloth_rest_positions(nx, ny, self.size[0], self.size[1], origin=self.origin)
 
-    def edges(self) -> np.ndarray:
-        if self.kind == "rope":
-            return geometry.rope_edges(self.count[0])
-        return geometry.cloth_edges(*self.count)
+@dataclass
+class Contacts:
+    """The contacts of one instant: geom index pairs (-1: the object) and signed distances."""
+
+    geoms: np.ndarray  # (C, 2) int
+    dist: np.ndarray  # (C,) m (negative: penetrating)
+    names: list[str] = field(repr=False, default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.dist)
+
+    def pairs(self) -> list[tuple[str, str, float]]:
+        """(geom, geom, distance) with names ("flex" for the object)."""
+
+        def name(i: int) -> str:
+            return self.names[i] if 0 <= i < len(self.names) else "flex"
+
+        return [
+            (name(int(a)), name(int(b)), float(c))
+            for (a, b), c in zip(self.geoms, self.dist, strict=True)
+        ]
 
 
 @dataclass
 class Observation:
+    """One instant of the scene: the object, the grippers and their realised twists."""
+
     points: np.ndarray  # (P, 3)
     gripper_pos: np.ndarray  # (G, 3)
     gripper_rot: np.ndarray  # (G, 3, 3)
+    twist: np.ndarray  # (G, 6) realised over the last step: [v world, omega gripper frame]
     time: float
-    contacts: list[tuple[str, str, float]] = field(default_factory=list)  # (geom, geom, dist)
+    contacts: Contacts
+    health: Health
 
 
-def _flexcomp_xml(obj: ObjectSpec) -> str:
-    rest = obj.rest_positions()
-    center = 0.5 * (rest.min(axis=0) + rest.max(axis=0))
-    if obj.kind == "rope":
-        n = obj.count[0]
-        sp = obj.size[0] / (n - 1)
-        count, spacing, dim = f"{n} 1 1", f"{sp} {sp} {sp}", 1
-    else:
-        nx, ny = obj.count
-        sx, sy = obj.size[0] / (nx - 1), obj.size[1] / (ny - 1)
-        count, spacing, dim = f"{nx} {ny} 1", f"{sx} {sy} {sx}", 2
-    return f"""
-<mujoco model="dirigid_scene">
-  <compiler angle="radian"/>
-  <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="elliptic"/>
-  <size memory="64M"/>
-  <visual><global offwidth="640" offheight="480"/></visual>
-  <worldbody>
-    <light pos="0 0 3" dir="0 0 -1" directional="true"/>
-    <flexcomp name="obj" type="grid" count="{count}" spacing="{spacing}"
-              pos="{center[0]} {center[1]} {center[2]}" radius="{obj.radius}" dim="{dim}"
-              mass="{obj.mass}" rgba="0.2 0.4 0.9 1">
-      <edge equality="true" solref="{EDGE_SOLREF} 1" damping="{obj.damping}"/>
-      <contact condim="3" solref="0.005 1" friction="{obj.friction}" selfcollide="none"/>
-    </flexcomp>
-  </worldbody>
-</mujoco>"""
+_WARNING_NAMES = {int(v): k for k, v in mujoco.mjtWarning.__members__.items()}
 
 
 def _look_down() -> np.ndarray:
@@ -123,229 +174,485 @@ def _look_down() -> np.ndarray:
     return np.diag([1.0, -1.0, -1.0])
 
 
+def _quat(rot: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(rot, dtype=float).ravel())
+    return q
+
+
+def _mat(quat: np.ndarray) -> np.ndarray:
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, quat)
+    return r.reshape(3, 3)
+
+
+def _exp_rot(omega_body: np.ndarray, h: float, rot: np.ndarray) -> np.ndarray:
+    """rot * exp(h [omega]_x): integrate a body-frame angular velocity exactly."""
+    q = _quat(rot)
+    mujoco.mju_quatIntegrate(q, np.asarray(omega_body, dtype=float), h)
+    mujoco.mju_normalize4(q)
+    return _mat(q)
+
+
+def _log_rot(rot: np.ndarray) -> np.ndarray:
+    """The axis-angle vector of a rotation matrix."""
+    q = _quat(rot)
+    v = np.zeros(3)
+    mujoco.mju_quat2Vel(v, q, 1.0)
+    return v
+
+
 class Scene:
     """A built MuJoCo scene. Use :func:`dirigid_jax.sim.make_scene` to get one by name."""
 
-    def __init__(
-        self,
-        name: str,
-        obj: ObjectSpec,
-        gripper_pos: np.ndarray,
-        grasp_radius: float,
-        obstacles: tuple[Any, ...],
-        gamma_s: float,
-        s_s: float = 0.4,
-        arms: bool = False,
-        settle_steps: int = 100,
-        arm_bases: np.ndarray | None = None,
-    ) -> None:
-        self.name = name
-        self.spec_object = obj
-        self.gamma_s = gamma_s
-        self.s_s = s_s
+    def __init__(self, config: SceneConfig) -> None:
+        self.config = config
+        self.name = config.name
+        self.spec_object = config.obj
+        self.gamma_s = config.gamma_s
+        self.s_s = config.s_s
+        self.tear_ratio = config.tear_ratio or 1.2 * config.gamma_s
         self.dt = CONTROL_DT
-        self.substeps = round(CONTROL_DT / PHYSICS_DT)
-        self.obstacles = tuple(as_primitives(obstacles))
-        self.rest_positions = obj.rest_positions()
-        self.initial_positions = obj.initial_positions()
-        self.edges = obj.edges()
-        self.rest_distances = geometry.euclidean_rest_distances(self.rest_positions)
+        self.arms = bool(config.arms)
+        self.is_rope = isinstance(config.obj, RopeSpec)
+        self.physics_dt = ROPE_PHYSICS_DT if self.is_rope else CLOTH_PHYSICS_DT
+        self.substeps = round(CONTROL_DT / self.physics_dt)
+        self.obstacles = tuple(ob.as_primitives(config.obstacles))
+        self.model_obstacles = tuple(inflate(p, config.obj.radius) for p in self.obstacles)
+        self.rest_positions = config.obj.rest_positions()
+        self.rest_distances = config.obj.rest_distances()
+        self.edges = config.obj.edges()
         self.num_points = len(self.rest_positions)
-        gp = np.asarray(gripper_pos, dtype=float).reshape(-1, 3)
+        gp = np.asarray(config.gripper_pos, dtype=float).reshape(-1, 3)
         self.num_grippers = len(gp)
-        self.grasp = geometry.grasp_from_radius(self.rest_positions, gp, grasp_radius)
-        self.arms = arms
-        self._build(gp, arm_bases)
-        self.settle_steps = settle_steps
+        self._initial_gripper_pos = gp
+        self._initial_gripper_rot = np.stack([_look_down()] * self.num_grippers)
+        self.grasp = self._grasp_sets(gp)
+        self._held = [np.flatnonzero(self.grasp[g]) for g in range(self.num_grippers)]
+        # Offsets of the held points in their gripper's frame (fixed by the rigid grasp).
+        init = self._initial_points()
+        self._held_offsets = [
+            (init[h] - gp[g]) @ self._initial_gripper_rot[g] for g, h in enumerate(self._held)
+        ]
+        self._build()
+        self._gamma_fn = jax.jit(stretch_ratio_core)
+        self._rest_j = jnp.asarray(self.rest_distances)
+        self._state0 = self._settled_state()
         self.reset()
 
     # -- construction ------------------------------------------------------------------------
 
-    def _build(self, gp: np.ndarray, arm_bases: np.ndarray | None) -> None:
-        spec = mujoco.MjSpec.from_string(_flexcomp_xml(self.spec_object))
-        for name, p in zip(
-            spec.flexes[0].vertbody, self.spec_object.initial_positions(), strict=True
-        ):
-            spec.body(name).pos = p
+    def _initial_points(self) -> np.ndarray:
+        o = self.spec_object
+        return o.initial_positions() if isinstance(o, ClothSpec) else o.rest_positions()
+
+    def _grasp_sets(self, gp: np.ndarray) -> np.ndarray:
+        num_p = self.num_points
+        if self.is_rope:
+            # Each gripper clamps the two nodes at its end of the rope.
+            grasp = np.zeros((self.num_grippers, num_p), dtype=bool)
+            ends = [(0, 1), (num_p - 1, num_p - 2)]
+            for g in range(self.num_grippers):
+                d0 = np.linalg.norm(self.rest_positions[0] - gp[g])
+                d1 = np.linalg.norm(self.rest_positions[-1] - gp[g])
+                grasp[g, list(ends[0] if d0 <= d1 else ends[1])] = True
+            return grasp
+        return geometry.grasp_from_radius(self._initial_points(), gp, self.config.grasp_radius)
+
+    def _object_xml(self) -> str:
+        o = self.spec_object
+        ph = self.physics_dt
+        if isinstance(o, RopeSpec):
+            n = o.num_points
+            pins = " ".join(map(str, np.flatnonzero(self.grasp.any(axis=0))))
+            return f"""
+<mujoco model="{self.name}">
+  <compiler angle="radian"/>
+  <option timestep="{ph}" integrator="discrete" solver="Newton" cone="pyramidal"/>
+  <size memory="64M"/>
+  <visual><global offwidth="640" offheight="480"/></visual>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" directional="true"/>
+    <flexcomp name="obj" type="grid" count="{n} 1 1" spacing="{o.spacing} {o.spacing} {o.spacing}"
+              pos="0 0 0" radius="{o.radius}" dim="1" mass="{o.mass}" rgba="0.2 0.4 0.9 1">
+      <elasticity young="{o.young}" poisson="0" damping="{o.damping}"/>
+      <edge equality="true" solref="{o.edge_solref} 1" solimp="{o.edge_solimp} {o.edge_solimp} 0.001"/>
+      <contact condim="3" solref="0.005 1" friction="{o.friction}" selfcollide="none"/>
+      <pin id="{pins}"/>
+    </flexcomp>
+  </worldbody>
+</mujoco>"""
+        nx, ny = o.count
+        sx, sy = o.size[0] / (nx - 1), o.size[1] / (ny - 1)
+        return f"""
+<mujoco model="{self.name}">
+  <compiler angle="radian"/>
+  <option timestep="{ph}" integrator="discrete" solver="CG" cone="pyramidal"
+          iterations="{CLOTH_ITERATIONS}" tolerance="1e-10"/>
+  <size memory="512M"/>
+  <visual><global offwidth="640" offheight="480"/></visual>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" directional="true"/>
+    <flexcomp name="obj" type="grid" count="{nx} {ny} 1" spacing="{sx} {sy} {sx}"
+              pos="0 0 0" radius="{o.radius}" dim="2" mass="{o.mass}" rgba="0.2 0.4 0.9 1">
+      <elasticity young="{o.young}" poisson="0" thickness="{o.thickness}"
+                  elastic2d="{o.elastic2d}" damping="{o.damping}"/>
+      <contact condim="3" solref="0.005 1" friction="{o.friction}" selfcollide="none"/>
+    </flexcomp>
+  </worldbody>
+</mujoco>"""
+
+    def _build(self) -> None:
+        spec = mujoco.MjSpec.from_string(self._object_xml())
+        flex = spec.flexes[0]
+        vb = list(flex.vertbody)
+        vert = np.array(flex.vert, dtype=float).reshape(-1, 3)
+        rest = self.rest_positions
+        # Vertex bodies sit at the rest shape (the elastic rest state is measured there at
+        # compile time); the initial shape is set through their slide DOFs at reset.
+        for i, b in enumerate(vb):
+            if b != "world":
+                spec.body(b).pos = rest[i]
+        if self.config.floor is not None:
+            floor = spec.worldbody.add_geom()
+            floor.name = "floor"
+            floor.type = mujoco.mjtGeom.mjGEOM_PLANE
+            floor.size = [0.0, 0.0, 0.05]
+            floor.pos = [0.0, 0.0, self.config.floor]
+            floor.rgba = [0.85, 0.85, 0.85, 1.0]
         for k, prim in enumerate(self.obstacles):
             add_obstacle_geom(spec.worldbody, prim, f"obstacle{k}")
-        rot0 = _look_down()
-        quat0 = np.zeros(4)
-        mujoco.mju_mat2Quat(quat0, rot0.ravel())
         self._gripper_bodies: list[str] = []
-        self._arm_joints: list[list[str]] = []
-        self._tool_sites: list[str] = []
-        for g in range(self.num_grippers):
-            if self.arms:
-                base = (
-                    arm_bases[g] if arm_bases is not None else gp[g] + np.array([0.0, -0.55, -0.45])
-                )
-                joints, tool, site = add_iiwa(spec, f"arm{g}_", base, np.array([1.0, 0, 0, 0]))
-                self._arm_joints.append(joints)
-                self._tool_sites.append(site)
-                self._gripper_bodies.append(tool)
-            else:
+        self._ik: ArmIK | None = None
+        if self.arms:
+            self._add_arms(spec)
+        else:
+            for g in range(self.num_grippers):
                 b = spec.worldbody.add_body()
                 b.name = f"gripper{g}"
-                b.mocap = True
-                b.pos = gp[g]
-                b.quat = quat0
+                b.pos = self._initial_gripper_pos[g]
+                b.quat = _quat(self._initial_gripper_rot[g])
+                b.gravcomp = 1.0
+                # Kinematic: its state is written every physics step. Heavy, so that within a
+                # step the constraint and contact solves do not move it either.
+                b.explicitinertial = True
+                b.mass = GRIPPER_MASS
+                b.inertia = [GRIPPER_INERTIA] * 3
+                j = b.add_joint()
+                j.type = mujoco.mjtJoint.mjJNT_FREE
+                j.name = f"gripper{g}_free"
                 self._gripper_bodies.append(b.name)
-            marker = spec.body(self._gripper_bodies[-1]).add_geom()
+        for name in self._gripper_bodies:
+            marker = spec.body(name).add_geom()
             marker.type = mujoco.mjtGeom.mjGEOM_SPHERE
-            marker.size = [0.012, 0, 0]
+            marker.size = [GRIPPER_RADIUS, 0, 0]
             marker.rgba = [0.9, 0.1, 0.1, 1]
             marker.contype = 0
             marker.conaffinity = 0
-            marker.mass = 0.01
-        self._initial_gripper_pos = gp.copy()
-        self._initial_gripper_rot = np.stack([rot0] * self.num_grippers)
-        if self.arms:
-            self._pin_to_arms(spec, gp, rot0)
-        self._repoint(spec, gp, rot0)
+            marker.mass = 0.0 if not self.arms else 0.05
+        if self.is_rope:
+            # Clamp: re-point the held (pinned) nodes into their gripper body.
+            for g, held in enumerate(self._held):
+                for k, vi in enumerate(held.tolist()):
+                    vb[vi] = self._gripper_bodies[g]
+                    vert[vi] = self._held_offsets[g][k]
+            flex.vertbody = vb
+            flex.vert = vert.ravel()
+        self.mjspec = spec
         self.model = spec.compile()
-        # Edge rest lengths are computed at compile time from qpos0; with arms the held vertices
-        # sit on tool bodies whose zero pose is elsewhere, so set them from the rest shape.
-        ev = self.model.flex_edge.reshape(-1, 2)
-        self.model.flexedge_length0[:] = np.linalg.norm(
-            self.rest_positions[ev[:, 0]] - self.rest_positions[ev[:, 1]], axis=1
-        )
-        self.data = mujoco.MjData(self.model)
-        # Slide dofs of the free vertices (flex vertex bodies may not carry joint damping, so the
-        # drag is applied as a generalised force before every physics step).
-        vb = self.model.flex_vertbodyid
-        free = [b for b in vb if self.model.body_mocapid[b] < 0 and self.model.body_dofnum[b] == 3]
-        self._vertex_dofs = (
-            np.concatenate([self.model.body_dofadr[b] + np.arange(3) for b in free])
-            if free
-            else np.zeros(0, dtype=int)
+        m = self.model
+        ev = m.flex_edge.reshape(-1, 2)
+        lengths = np.linalg.norm(rest[ev[:, 0]] - rest[ev[:, 1]], axis=1)
+        if isinstance(self.spec_object, RopeSpec):
+            lengths = np.full(len(ev), self.spec_object.spacing)
+        m.flexedge_length0[:] = lengths
+        self.data = mujoco.MjData(m)
+        self._vertex_bodies = np.asarray(m.flex_vertbodyid)
+        free = [
+            i
+            for i, b in enumerate(self._vertex_bodies)
+            if m.body_dofnum[b] == 3 and m.body_mocapid[b] < 0 and not self._is_gripper_body(b)
+        ]
+        self._free_vertices = np.asarray(free, dtype=int)
+        self._vertex_dof = np.full(self.num_points, -1)
+        self._vertex_qpos = np.full(self.num_points, -1)
+        for i in free:
+            b = self._vertex_bodies[i]
+            self._vertex_dof[i] = m.body_dofadr[b]
+            self._vertex_qpos[i] = m.jnt_qposadr[m.body_jntadr[b]]
+        self._drag_dofs = np.concatenate(
+            [self._vertex_dof[i] + np.arange(3) for i in free if not self._held_mask()[i]]
+            or [np.zeros(0, dtype=int)]
         )
         self._drag = self.spec_object.drag * self.spec_object.mass / self.num_points
-        self._gripper_body_ids = np.array(
-            [
-                mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, n)
-                for n in self._gripper_bodies
-            ]
+        if not self.is_rope:
+            for vi in np.flatnonzero(self._held_mask()).tolist():
+                b = int(self._vertex_bodies[vi])
+                m.body_mass[b] *= HELD_MASS_FACTOR
+                m.body_inertia[b] *= HELD_MASS_FACTOR
+                m.body_gravcomp[b] = 1.0
+            mujoco.mj_setConst(m, self.data)
+        self._gripper_ids = np.array(
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in self._gripper_bodies]
         )
-        self._mocap_ids = np.array([self.model.body_mocapid[b] for b in self._gripper_body_ids])
-        if self.arms:
-            self._setup_trackers()
-
-    def _pin_to_arms(self, spec: mujoco.MjSpec, gp: np.ndarray, rot0: np.ndarray) -> None:
-        """Solve the arms' IK to the initial gripper poses before the flex is pinned to them."""
-        m = spec.compile()
-        self._home_q = []
-        for g in range(self.num_grippers):
-            home = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 0.9, 0.0])
-            tr = ArmTracker.for_arm(
-                m, self._arm_joints[g], self._tool_sites[g], home, damping=1e-2, null_gain=0.05
-            )
-            q = home.copy()
-            for _ in range(200):
-                q, _ = tr.solve(q, gp[g], rot0, iterations=1)
-            x, r = tr.fk(q)
-            if np.linalg.norm(x - gp[g]) > 1e-4 or np.abs(r - rot0).max() > 1e-3:
-                raise RuntimeError(f"arm {g}: the initial gripper pose is out of reach")
-            self._home_q.append(q)
-
-    def _repoint(self, spec: mujoco.MjSpec, gp: np.ndarray, rot0: np.ndarray) -> None:
-        """Hard-pin held vertices to their gripper body: re-point first, then delete bodies."""
-        flex = spec.flexes[0]
-        old = list(flex.vertbody)
-        pos0 = np.array([spec.body(b).pos for b in old])
-        self._vertex_offset = np.zeros((len(old), 3))
-        new = list(old)
-        vert = np.zeros((len(old), 3))
-        for g in range(self.num_grippers):
-            for i in np.flatnonzero(self.grasp[g]):
-                new[i] = self._gripper_bodies[g]
-                # Local offset in the gripper frame (the same for a mocap and an arm tool body:
-                # both start at gp[g] with orientation rot0; arms are reset to that IK pose).
-                vert[i] = rot0.T @ (pos0[i] - gp[g])
-        flex.vertbody = new
-        flex.vert = vert.ravel()
-        for a, b in zip(old, new, strict=True):
-            if a != b:
-                spec.delete(spec.body(a))
-
-    def _setup_trackers(self) -> None:
-        m = self.model
-        self._trackers = [
-            ArmTracker.for_arm(m, self._arm_joints[g], self._tool_sites[g], self._home_q[g])
-            for g in range(self.num_grippers)
+        if not self.arms:
+            jids = [
+                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"gripper{g}_free")
+                for g in range(self.num_grippers)
+            ]
+            self._grip_qadr = np.array([m.jnt_qposadr[j] for j in jids])
+            self._grip_dadr = np.array([m.jnt_dofadr[j] for j in jids])
+        self._geom_names = [
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or f"geom{i}" for i in range(m.ngeom)
         ]
-        self._qadr = [tr.qpos_adr for tr in self._trackers]
-        self._lead = -m.actuator_biasprm[:, 2] / m.actuator_gainprm[:, 0]
+        self._model_hash = _model_hash(m, self, SIM_VERSION)
 
-    # -- state -------------------------------------------------------------------------------
+    def _held_mask(self) -> np.ndarray:
+        return np.asarray(self.grasp.any(axis=0))
 
-    def reset(self) -> Observation:
+    def _is_gripper_body(self, b: int) -> bool:
+        name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, int(b)) or ""
+        return name in self._gripper_bodies
+
+    def _add_arms(self, spec: mujoco.MjSpec) -> None:
+        cfg = self.config
+        if len(cfg.arm_bases) != self.num_grippers:
+            raise ValueError(
+                f"arm_bases: expected one (position, yaw) per gripper ({self.num_grippers}), "
+                f"got {len(cfg.arm_bases)}"
+            )
+        bases = [(pos, yaw, cfg.pedestal_bottom) for pos, yaw in cfg.arm_bases]
+        # 1) Where the arms must start: IK from a generic elbow-up posture.
+        generic = [np.array([0.0, 0.5, 0.0, -1.5, 0.0, 1.0, 0.0]) for _ in bases]
+        targets = list(zip(self._initial_gripper_pos, self._initial_gripper_rot, strict=True))
+        home = ArmIK(bases, self.obstacles).reach(targets, generic)
+        # 2) Bake that posture into the links: joint value 0 is the start, so the model's
+        # reference configuration (where MuJoCo measures the rope's rest state) holds the hands
+        # at the initial gripper poses.
+        self._ik = ArmIK(bases, self.obstacles, home=home)
+        self._home_q = [np.zeros(7) for _ in bases]
+        for g, (pos, yaw, bottom) in enumerate(bases):
+            prefix = f"arm{g}_"
+            add_iiwa(spec, prefix, pos, yaw, bottom, home=home[g])
+            self._gripper_bodies.append(arm_names(prefix)[1])
+
+    # -- settled starts ----------------------------------------------------------------------
+
+    def _cache_path(self) -> Path:
+        return cache_dir() / "settled" / f"{self.name}-{self._model_hash}.npz"
+
+    def _settled_state(self) -> dict[str, Any]:
+        path = self._cache_path()
+        if path.exists():
+            try:
+                with np.load(path) as z:
+                    return {"physics": z["physics"], "q_cmd": list(z["q_cmd"]), "time": 0.0}
+            except (OSError, KeyError, ValueError):
+                pass  # a damaged cache entry: settle again
+        self._reset_raw()
+        hold = 0.0
+        t = 0.0
+        prev = self._points()
+        drag = self._drag
+        # Settle under strong air drag (quick to rest), then under the scene's own drag until
+        # every point has stayed slower than SETTLE_SPEED for SETTLE_HOLD.
+        self._drag = drag * SETTLE_DRAG_FACTOR
+        while t < SETTLE_MAX:
+            if t >= SETTLE_MAX / 2:
+                self._drag = drag
+            self._advance(np.zeros((self.num_grippers, 6)))
+            t += self.dt
+            pts = self._points()
+            speed = float(np.abs(pts - prev).max()) / self.dt
+            prev = pts
+            hold = hold + self.dt if speed < SETTLE_SPEED else 0.0
+            if hold >= SETTLE_HOLD:
+                if self._drag == drag:
+                    break
+                self._drag, hold = drag, 0.0  # now check at rest with the scene's own drag
+        self._drag = drag
+        self.settle_time = t
+        state = self._raw_state()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, physics=state["physics"], q_cmd=np.asarray(state["q_cmd"]))
+            tmp.replace(path)
+        except OSError:
+            pass  # an unwritable cache only costs the settling next time
+        return state
+
+    def _reset_raw(self) -> None:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
+        init = self._initial_points()
+        for i in self._free_vertices:
+            d.qpos[self._vertex_qpos[i] : self._vertex_qpos[i] + 3] = (
+                init[i] - self.rest_positions[i]
+            )
+        self._ref_pos = self._initial_gripper_pos.copy()
+        self._ref_rot = self._initial_gripper_rot.copy()
         if self.arms:
-            for g in range(self.num_grippers):
-                d.qpos[self._qadr[g]] = self._home_q[g]
             self._q_cmd = [q.copy() for q in self._home_q]
+            self._ik.set_q(self._q_cmd)  # type: ignore[union-attr]
             d.ctrl[:] = np.concatenate(self._q_cmd)
-        else:
-            quat = np.zeros(4)
-            for g in range(self.num_grippers):
-                mujoco.mju_mat2Quat(quat, self._initial_gripper_rot[g].ravel())
-                d.mocap_pos[self._mocap_ids[g]] = self._initial_gripper_pos[g]
-                d.mocap_quat[self._mocap_ids[g]] = quat
+        self._prev_pose = (self._ref_pos.copy(), self._ref_rot.copy())
+        self._set_grippers(np.zeros((self.num_grippers, 6)))
         mujoco.mj_forward(m, d)
-        for _ in range(self.settle_steps):
-            self._physics_step()
-        d.time = 0.0
-        self.clipped = np.zeros(self.num_grippers, dtype=bool)
+
+    def _raw_state(self) -> dict[str, Any]:
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        s = np.zeros(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, s, spec)
+        q_cmd = [q.copy() for q in self._q_cmd] if self.arms else []
+        return {"physics": s, "q_cmd": q_cmd, "time": float(self.data.time)}
+
+    def reset(self) -> Observation:
+        """Back to the settled start (time 0, grippers at rest). Returns the first observation."""
+        self._load_raw(self._state0)
+        self.data.time = 0.0
+        self._warnings = self._warning_counts()
+        self._last_twist = np.zeros((self.num_grippers, 6))
+        self._last_health_extra: dict[str, Any] = {}
         return self.observe()
 
-    def observe(self) -> Observation:
-        d = self.data
-        pos = d.xpos[self._gripper_body_ids].copy()
-        rot = d.xmat[self._gripper_body_ids].reshape(-1, 3, 3).copy()
-        contacts = []
-        for c in d.contact[: d.ncon]:
-            n1 = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, c.geom1) or "flex"
-            n2 = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, c.geom2) or "flex"
-            contacts.append((n1, n2, float(c.dist)))
-        return Observation(
-            points=d.flexvert_xpos.copy(),
-            gripper_pos=pos,
-            gripper_rot=rot,
-            time=float(d.time),
-            contacts=contacts,
-        )
-
-    def deformable_object(self) -> DeformableObject:
-        return DeformableObject.create(self.rest_distances, self.grasp)
-
-    def object_state(self, obs: Observation | None = None) -> ObjectState:
-        o = obs or self.observe()
-        return ObjectState.create(o.points, o.gripper_pos, o.gripper_rot)
-
-    def save_state(self) -> dict[str, Any]:
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        size = mujoco.mj_stateSize(self.model, spec)
-        s = np.zeros(size)
-        mujoco.mj_getState(self.model, self.data, s, spec)
-        out: dict[str, Any] = {"physics": s}
-        if self.arms:
-            out["q_cmd"] = [q.copy() for q in self._q_cmd]
-        return out
-
-    def load_state(self, state: dict[str, Any]) -> None:
+    def _load_raw(self, state: dict[str, Any]) -> None:
         mujoco.mj_setState(
             self.model, self.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION
         )
         if self.arms:
-            self._q_cmd = [q.copy() for q in state["q_cmd"]]
-        mujoco.mj_forward(self.model, self.data)
+            self._q_cmd = [np.asarray(q, dtype=float).copy() for q in state["q_cmd"]]
+            self._ik.set_q(self._q_cmd)  # type: ignore[union-attr]
+            poses = self._ik.fk(self._q_cmd)  # type: ignore[union-attr]
+            self._ref_pos = np.stack([p for p, _ in poses])
+            self._ref_rot = np.stack([r for _, r in poses])
+        else:
+            d = self.data
+            self._ref_pos = np.stack([d.qpos[a : a + 3] for a in self._grip_qadr]).copy()
+            self._ref_rot = np.stack([_mat(d.qpos[a + 3 : a + 7]) for a in self._grip_qadr])
+        self._prev_pose = self._hand_poses()
+        self._refresh()
+
+    # -- state -------------------------------------------------------------------------------
+
+    def save_state(self) -> dict[str, Any]:
+        """A snapshot that :meth:`load_state` restores bit-exactly (on this scene only)."""
+        s = self._raw_state()
+        s["scene"] = self._model_hash
+        s["ref"] = (self._ref_pos.copy(), self._ref_rot.copy())
+        return s
+
+    def load_state(self, state: dict[str, Any]) -> Observation:
+        if not isinstance(state, dict) or "physics" not in state:
+            raise ValueError("state: expected a dict from Scene.save_state()")
+        if state.get("scene") != self._model_hash:
+            raise ValueError(
+                f"state: saved from another scene (model {state.get('scene')!r}), not "
+                f"{self.name!r} (model {self._model_hash!r})"
+            )
+        self._load_raw(state)
+        self.data.time = state["time"]
+        self._ref_pos, self._ref_rot = (a.copy() for a in state["ref"])
+        self._last_twist = np.zeros((self.num_grippers, 6))
+        self._warnings = self._warning_counts()
+        return self.observe()
+
+    def _points(self) -> np.ndarray:
+        return self.data.flexvert_xpos.copy()
+
+    def _hand_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        d = self.data
+        pos = d.xpos[self._gripper_ids].copy()
+        rot = d.xmat[self._gripper_ids].reshape(-1, 3, 3).copy()
+        if self.arms:
+            # The gripper centre is the tool site (same frame as the tool body).
+            return pos, rot
+        return pos, rot
+
+    def _refresh(self) -> None:
+        """Recompute kinematics, flex and contacts at the current state (one instant)."""
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_flex(m, d)
+        mujoco.mj_collision(m, d)
+
+    def observe(self) -> Observation:
+        """The current instant: points, gripper poses, realised twists, contacts, health."""
+        d = self.data
+        pos, rot = self._hand_poses()
+        contacts = Contacts(
+            np.asarray(d.contact.geom[: d.ncon]).copy(),
+            np.asarray(d.contact.dist[: d.ncon]).copy(),
+            self._geom_names,
+        )
+        points = self._points()
+        return Observation(
+            points=points,
+            gripper_pos=pos,
+            gripper_rot=rot,
+            twist=self._last_twist.copy(),
+            time=float(d.time),
+            contacts=contacts,
+            health=self._health(points, pos, rot),
+        )
+
+    def _warning_counts(self) -> np.ndarray:
+        return np.asarray(self.data.warning.number).copy()
+
+    def stretch_ratio(self, points: np.ndarray) -> float:
+        """Eq. 11 for this object. A rope's rest distances are arc lengths, so by the triangle
+        inequality the largest pair ratio is attained by an edge: O(P) instead of O(P^2)."""
+        if isinstance(self.spec_object, RopeSpec):
+            seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+            return float(seg.max() / self.spec_object.spacing)
+        return float(self._gamma_fn(jnp.asarray(points), self._rest_j))
+
+    def _health(self, points: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> Health:
+        gamma = self.stretch_ratio(points)
+        err = 0.0
+        for g, held in enumerate(self._held):
+            want = pos[g] + self._held_offsets[g] @ rot[g].T
+            err = max(err, float(np.linalg.norm(points[held] - want, axis=1).max()))
+        dist = _min_distance(self.obstacles, pos)
+        pen = -dist  # > 0: the gripper centre is inside an obstacle
+        counts = self._warning_counts()
+        new = counts - self._warnings
+        self._warnings = counts
+        extra = self._last_health_extra
+        return Health(
+            stretch_ratio=gamma,
+            grasp_error=err,
+            gripper_penetration=pen,
+            warnings={_WARNING_NAMES.get(int(i), str(i)): int(new[i]) for i in np.flatnonzero(new)},
+            tear=gamma > self.tear_ratio,
+            impossible=bool(np.any(pen > 0)),
+            clipped=bool(extra.get("clipped", False)),
+            ik_error=float(extra.get("ik_error", 0.0)),
+        )
+
+    def deformable_object(self) -> DeformableObject:
+        """The model-side description: rest distances and grasp of this scene's object."""
+        return DeformableObject.create(self.rest_distances, self.grasp)
+
+    def stretching_pairs(self) -> StretchingPairs:
+        """Stretching-avoidance pairs of this scene's object (rest shape, grasp)."""
+        o = self.spec_object
+        rest = o.straight_positions() if isinstance(o, RopeSpec) else self.rest_positions
+        return geometry.stretching_pairs(rest, self.rest_distances, self.grasp)
+
+    def object_state(self, obs: Observation | None = None) -> ObjectState:
+        """The MuJoCo -> JAX boundary: an :class:`~dirigid_jax.ObjectState` of an observation."""
+        o = obs or self.observe()
+        return ObjectState.create(o.points, o.gripper_pos, o.gripper_rot)
 
     # -- stepping ----------------------------------------------------------------------------
 
-    def _check_twist(self, twist: Any) -> np.ndarray:
-        t = np.asarray(twist, dtype=float)
+    def check_twist(self, twist: Any) -> np.ndarray:
+        """Validate a (G, 6) or (6G,) twist; ValueError for bad shapes, NaN or absurd speeds."""
+        t = np.asarray(twist, dtype=float) if not isinstance(twist, np.ndarray) else twist
+        if t.dtype.kind not in "fiu":
+            raise ValueError(f"twist: expected a real array, got dtype {t.dtype}")
+        t = t.astype(float)
         if t.shape == (6 * self.num_grippers,):
             t = t.reshape(self.num_grippers, 6)
         if t.shape != (self.num_grippers, 6):
@@ -364,66 +671,174 @@ class Scene:
         return t
 
     def step(self, twist: Any) -> Observation:
-        """Execute twist (G, 6) = [v world, omega gripper frame] for one control step dt."""
-        t = self._check_twist(twist)
-        d = self.data
-        h = PHYSICS_DT
-        if self.arms:
-            self._step_arms(t)
-            return self.observe()
-        for _ in range(self.substeps):
-            for g in range(self.num_grippers):
-                k = self._mocap_ids[g]
-                d.mocap_pos[k] = d.mocap_pos[k] + t[g, :3] * h
-                q = d.mocap_quat[k].copy()
-                mujoco.mju_quatIntegrate(q, t[g, 3:], h)
-                mujoco.mju_normalize4(q)
-                d.mocap_quat[k] = q
-            self._physics_step()
+        """Execute twist (G, 6) = [v world (m/s), omega gripper frame (rad/s)] for one control
+        step dt; returns the observation at its end."""
+        t = self.check_twist(twist)
+        start = self._hand_poses()
+        self._advance(t)
+        pos, rot = self._hand_poses()
+        self._last_twist = _twist_between(start, (pos, rot), self.dt)
         return self.observe()
 
-    def _step_arms(self, t: np.ndarray) -> None:
+    def _advance(self, t: np.ndarray) -> None:
+        extra: dict[str, Any] = {"clipped": False, "ik_error": 0.0}
+        if self.arms:
+            self._advance_arms(t, extra)
+        else:
+            h = self.physics_dt
+            for _ in range(self.substeps):
+                for g in range(self.num_grippers):
+                    self._ref_pos[g] = self._ref_pos[g] + t[g, :3] * h
+                    self._ref_rot[g] = _exp_rot(t[g, 3:], h, self._ref_rot[g])
+                self._set_grippers(t)
+                self._physics_step()
+            self._set_grippers(t)
+        self._last_health_extra = extra
+        self._refresh()
+
+    def _set_grippers(self, t: np.ndarray) -> None:
+        """Write the free grippers' poses/twists (and the prescribed cloth vertices)."""
         d = self.data
-        targets = []
-        for g, tr in enumerate(self._trackers):
-            x, r = tr.fk(self._q_cmd[g])
-            x_des = x + t[g, :3] * self.dt
-            q = np.zeros(4)
-            mujoco.mju_mat2Quat(q, r.ravel())
-            mujoco.mju_quatIntegrate(q, t[g, 3:], self.dt)
-            r_des = np.zeros(9)
-            mujoco.mju_quat2Mat(r_des, q)
-            q_new, clipped = tr.solve(self._q_cmd[g], x_des, r_des.reshape(3, 3))
-            self.clipped[g] = clipped
-            targets.append((self._q_cmd[g], q_new))
-            self._q_cmd[g] = q_new
-        # Velocity feed-forward: a position servo f = kp (u - q) - kv qdot lags by kv/kp * qdot;
-        # commanding u = q_ref + kv/kp * qdot_ref cancels that lag.
-        qdot = np.concatenate([(q1 - q0) / self.dt for q0, q1 in targets])
+        if not self.arms:
+            for g in range(self.num_grippers):
+                qa, da = self._grip_qadr[g], self._grip_dadr[g]
+                d.qpos[qa : qa + 3] = self._ref_pos[g]
+                d.qpos[qa + 3 : qa + 7] = _quat(self._ref_rot[g])
+                d.qvel[da : da + 3] = t[g, :3]
+                d.qvel[da + 3 : da + 6] = t[g, 3:]
+            if not self.is_rope:
+                v = [t[g, :3] for g in range(self.num_grippers)]
+                w = [self._ref_rot[g] @ t[g, 3:] for g in range(self.num_grippers)]
+                self._prescribe(self._ref_pos, self._ref_rot, v, w)
+
+    def _prescribe(self, pos: Any, rot: Any, v: Any, w: Any) -> None:
+        """Set the held cloth vertices to their place on the gripper (pose, world twist)."""
+        d = self.data
+        for g, held in enumerate(self._held):
+            r = self._held_offsets[g] @ rot[g].T
+            target = pos[g] + r
+            vel = v[g] + np.cross(w[g], r)
+            for k, i in enumerate(held):
+                qa, da = self._vertex_qpos[i], self._vertex_dof[i]
+                d.qpos[qa : qa + 3] = target[k] - self.rest_positions[i]
+                d.qvel[da : da + 3] = vel[k]
+
+    def _advance_arms(self, t: np.ndarray, extra: dict[str, Any]) -> None:
+        ik = self._ik
+        assert ik is not None
+        d = self.data
+        for g in range(self.num_grippers):
+            self._ref_pos[g] = self._ref_pos[g] + t[g, :3] * self.dt
+            self._ref_rot[g] = _exp_rot(t[g, 3:], self.dt, self._ref_rot[g])
+        ik.set_q(self._q_cmd)
+        q_new, info = ik.solve(list(zip(self._ref_pos, self._ref_rot, strict=True)), self.dt)
+        extra["clipped"] = bool(any(info["at_joint_limit"])) or info["pose_error"] > 1e-3
+        extra["ik_error"] = info["pose_error"]
+        q_old = self._q_cmd
+        self._q_cmd = q_new
+        qdot = np.concatenate([(q1 - q0) / self.dt for q0, q1 in zip(q_old, q_new, strict=True)])
+        lead = self._servo_lead()
+        qd = [(q1 - q0) / self.dt for q0, q1 in zip(q_old, q_new, strict=True)]
         for s in range(self.substeps):
-            a = (s + 1) / self.substeps
-            q_ref = np.concatenate([(1 - a) * q0 + a * q1 for q0, q1 in targets])
-            d.ctrl[:] = q_ref + self._lead * qdot
+            a = s / self.substeps
+            q_ref = [(1 - a) * q0 + a * q1 for q0, q1 in zip(q_old, q_new, strict=True)]
+            if not self.is_rope:
+                self._prescribe_from_arms(q_ref, qd)
+            a1 = (s + 1) / self.substeps
+            d.ctrl[:] = (
+                np.concatenate(
+                    [(1 - a1) * q0 + a1 * q1 for q0, q1 in zip(q_old, q_new, strict=True)]
+                )
+                + lead * qdot
+            )
             self._physics_step()
+        if not self.is_rope:
+            self._prescribe_from_arms(q_new, qd)
+
+    def _servo_lead(self) -> np.ndarray:
+        # A position servo f = kp (u - q) - kv qdot lags by kv/kp * qdot; commanding
+        # u = q_ref + kv/kp * qdot_ref cancels that lag (velocity feed-forward).
+        m = self.model
+        return -m.actuator_biasprm[:, 2] / m.actuator_gainprm[:, 0]
+
+    def _prescribe_from_arms(self, qs: list[np.ndarray], qd: list[np.ndarray]) -> None:
+        """The held cloth vertices follow the arms' commanded hand poses (the servos track them
+        to a fraction of a millimetre; the difference shows as the grasp error)."""
+        ik = self._ik
+        assert ik is not None
+        poses = ik.fk(qs)
+        vel = ik.hand_velocity(qs, qd)
+        self._prescribe(
+            [p for p, _ in poses], [r for _, r in poses], [v for v, _ in vel], [w for _, w in vel]
+        )
 
     def _physics_step(self) -> None:
         d = self.data
-        d.qfrc_applied[self._vertex_dofs] = -self._drag * d.qvel[self._vertex_dofs]
+        d.qfrc_applied[self._drag_dofs] = -self._drag * d.qvel[self._drag_dofs]
         mujoco.mj_step(self.model, d)
 
-    def held_point_error(self, obs: Observation | None = None) -> float:
-        """Largest distance of a held vertex from where its gripper holds it (m)."""
-        o = obs or self.observe()
-        err = 0.0
-        for g in range(self.num_grippers):
-            held = np.flatnonzero(self.grasp[g])
-            want = (
-                o.gripper_pos[g]
-                + (
-                    o.gripper_rot[g]
-                    @ self._initial_gripper_rot[g].T
-                    @ (self.initial_positions[held] - self._initial_gripper_pos[g]).T
-                ).T
+
+def _twist_between(
+    start: tuple[np.ndarray, np.ndarray], end: tuple[np.ndarray, np.ndarray], dt: float
+) -> np.ndarray:
+    """The constant twist [v world, omega body] that moves each pose ``start`` to ``end`` in dt."""
+    (p0, r0), (p1, r1) = start, end
+    out = np.zeros((len(p0), 6))
+    for g in range(len(p0)):
+        out[g, :3] = (p1[g] - p0[g]) / dt
+        out[g, 3:] = _log_rot(r0[g].T @ r1[g]) / dt
+    return out
+
+
+def _model_hash(model: mujoco.MjModel, scene: Scene, version: str) -> str:
+    """Hash of the compiled model (its MJB bytes, after the run-time edits) and the settle rules."""
+    buf = np.zeros(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buf)
+    h = hashlib.sha256(buf.tobytes())
+    h.update(
+        repr(
+            (
+                dataclasses.astuple(scene.config.obj),
+                scene._initial_points().round(9).tobytes(),
+                SETTLE_SPEED,
+                SETTLE_HOLD,
+                SETTLE_MAX,
+                HELD_MASS_FACTOR,
+                version,
             )
-            err = max(err, float(np.linalg.norm(o.points[held] - want, axis=1).max()))
-        return err
+        ).encode()
+    )
+    return h.hexdigest()[:16]
+
+
+def _min_distance(prims: tuple[Any, ...], x: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of each point (N, 3) to the nearest obstacle (NumPy; inf if none)."""
+    out = np.full(len(x), np.inf)
+    for p in prims:
+        out = np.minimum(out, _sdf_numpy(p, x))
+    return out
+
+
+def _sdf_numpy(p: Any, x: np.ndarray) -> np.ndarray:
+    """The primitives' signed distances in NumPy (the same formulas as dirigid_jax.obstacles)."""
+    if isinstance(p, ob.Sphere):
+        return np.linalg.norm(x - np.asarray(p.center), axis=1) - float(p.radius)
+    if isinstance(p, ob.Plane):
+        return (x - np.asarray(p.point)) @ np.asarray(p.normal)
+    if isinstance(p, ob.Box):
+        local = (x - np.asarray(p.center)) @ np.asarray(p.rotation)
+        q = np.abs(local) - np.asarray(p.half_extents)
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+    if isinstance(p, ob.Capsule):
+        a, b = np.asarray(p.a), np.asarray(p.b)
+        w = b - a
+        t = np.clip((x - a) @ w / max(float(w @ w), 1e-300), 0.0, 1.0)
+        return np.linalg.norm(x - (a + t[:, None] * w), axis=1) - float(p.radius)
+    if isinstance(p, ob.Cylinder):
+        m = x - np.asarray(p.center)
+        axis = np.asarray(p.axis)
+        s = m @ axis
+        rho = np.linalg.norm(m - s[:, None] * axis, axis=1)
+        d = np.stack([rho - float(p.radius), np.abs(s) - float(p.half_length)], axis=1)
+        return np.minimum(d.max(axis=1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=1)
+    raise ValueError(f"unsupported primitive {type(p).__name__}")
