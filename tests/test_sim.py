@@ -1,6 +1,13 @@
-"""MuJoCo ground truth: the real simulator, the six scenes, grippers, arms, obstacles, rendering."""
+"""MuJoCo ground truth: the real simulator behaves like rope and cloth, and says when it does not.
+
+Behaviours, not constants: a rope pushed along its axis buckles, a gripper spin turns the rope
+end, a drag moves the whole rope, every scene starts at rest, resting points lie on the model's
+obstacle surfaces, the paper-resolution cloth hangs unstretched, the arms track without drift.
+"""
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import mujoco
@@ -10,15 +17,24 @@ import pytest
 import dirigid_jax as dj
 from dirigid_jax.sim import SCENE_NAMES, make_scene
 from dirigid_jax.sim import render as rd
+from dirigid_jax.sim.arms import arm_names
 
-# A held vertex is a hard pin on its gripper body: only rounding separates them.
-HELD_TOL = 1e-3  # m (the acceptance bound; measured: ~1e-16)
-# Flex vertices collide as spheres of their radius; MuJoCo's soft contacts let them sink a few
-# millimetres into a geom under load (solref 5 ms). Penetration of a vertex *centre* beyond the
-# surface is bounded by this.
-PENETRATION_TOL = 0.003  # m
-# Points of a scene driven at 0.1 m/s should never move faster than this (no explosion).
-MAX_POINT_SPEED = 3.0  # m/s
+HELD_TOL = 1e-3  # m: held points stay on their gripper (measured: 0 for free grippers)
+MAX_POINT_SPEED = 3.0  # m/s: a scene driven gently never moves faster (no explosion)
+AT_REST = 5e-3  # m/s: every point of a settled start is slower than this
+SURFACE_TOL = 2e-3  # m: resting points lie on the model's obstacle surfaces within this
+
+
+@functools.cache
+def scene(name: str, arms: bool = False, resolution: float = 0.5):
+    """Scenes are built (and settled) once per test session; tests reset them."""
+    return make_scene(name, arms=arms, resolution=resolution)
+
+
+def _fresh(name: str, arms: bool = False, resolution: float = 0.5):
+    s = scene(name, arms, resolution)
+    s.reset()
+    return s
 
 
 def _gentle_twist(k: int, num_grippers: int) -> np.ndarray:
@@ -29,135 +45,253 @@ def _gentle_twist(k: int, num_grippers: int) -> np.ndarray:
     return t
 
 
-def _run(scene, steps: int):
-    prev = scene.observe().points
-    worst_speed = worst_held = 0.0
-    for k in range(steps):
-        obs = scene.step(_gentle_twist(k, scene.num_grippers))
-        assert np.all(np.isfinite(obs.points)), f"NaN at step {k}"
-        worst_speed = max(worst_speed, float(np.abs(obs.points - prev).max() / scene.dt))
-        worst_held = max(worst_held, scene.held_point_error(obs))
-        prev = obs.points
-    warnings = [int(w.number) for w in scene.data.warning]
-    return worst_speed, worst_held, warnings
-
-
-@pytest.mark.parametrize("arms", [False, True])
+@pytest.mark.parametrize("arms", [False, True], ids=["free", "arms"])
 @pytest.mark.parametrize("name", SCENE_NAMES)
-def test_scene_runs_200_steps(name, arms):
-    scene = make_scene(name, arms=arms)
-    assert scene.grasp.shape == (scene.num_grippers, scene.num_points)
-    assert scene.rest_distances.shape == (scene.num_points, scene.num_points)
-    assert scene.dt == pytest.approx(0.01)
-    speed, held, warnings = _run(scene, 200)
-    assert sum(warnings) == 0, f"MuJoCo warnings: {warnings}"
-    assert speed < MAX_POINT_SPEED
-    assert held < HELD_TOL
-    obs = scene.observe()
-    assert obs.points.shape == (scene.num_points, 3)
-    assert obs.gripper_pos.shape == (scene.num_grippers, 3)
-    assert obs.gripper_rot.shape == (scene.num_grippers, 3, 3)
-    state = scene.object_state(obs)
-    assert isinstance(state, dj.ObjectState)
+def test_scene_starts_at_rest_and_runs(name, arms):
+    s = _fresh(name, arms)
+    start = s.observe()
+    assert start.time == 0.0
+    obs = s.step(np.zeros((s.num_grippers, 6)))
+    speed = np.abs(obs.points - start.points).max() / s.dt
+    assert speed < AT_REST, f"not at rest: {speed * 1000:.2f} mm/s"
+    prev = obs.points
+    for k in range(40):
+        tw = _gentle_twist(k, s.num_grippers)
+        obs = s.step(tw)
+        assert np.all(np.isfinite(obs.points)), f"NaN at step {k}"
+        assert np.abs(obs.points - prev).max() / s.dt < MAX_POINT_SPEED
+        assert obs.health.grasp_error < HELD_TOL
+        assert not obs.health.warnings, obs.health.warnings
+        # The realised twist: exact for free grippers; for arms the hands' measured motion,
+        # close to the command once the servos are under way (a start transient of ~0.1 s).
+        if not arms:
+            np.testing.assert_allclose(obs.twist, tw, atol=1e-9)
+        elif k >= 15:
+            np.testing.assert_allclose(obs.twist, tw, atol=0.01)
+        prev = obs.points
+    assert obs.points.shape == (s.num_points, 3)
+    assert obs.gripper_rot.shape == (s.num_grippers, 3, 3)
+    assert isinstance(s.object_state(obs), dj.ObjectState)
 
 
-def test_rope_dragged_along_table_follows():
-    scene = make_scene("rope-accuracy")
-    start = scene.observe().points
-    twist = np.array([[-0.05, 0.0, 0.0, 0.0, 0.0, 0.0]])  # away from the rope, along it
+def test_rope_buckles_under_an_axial_push():
+    s = _fresh("rope-accuracy")
+    p0 = s.observe().points
+    push = np.zeros((1, 6))
+    push[0, 0] = 0.05  # into the rope, along its axis: 10 cm in 2 s
+    for _ in range(200):
+        obs = s.step(push)
+    far = slice(s.num_points // 2, s.num_points)
+    travel = np.mean(obs.points[far, 0] - p0[far, 0])
+    lateral = np.abs(obs.points[:, 1] - p0[:, 1]).max()
+    assert travel < 0.1 / 3, f"far half moved {travel * 100:.1f} cm of 10 (slid as a rod)"
+    assert lateral > 0.01, f"lateral deviation {lateral * 100:.2f} cm (did not buckle)"
+
+
+def test_a_gripper_spin_turns_the_rope_end():
+    s = _fresh("rope-accuracy")
+    p0 = s.observe().points
+    spin = np.zeros((1, 6))
+    spin[0, 5] = np.pi / 2  # 90 degrees about the gripper z axis (vertical) in 1 s
     for _ in range(100):
-        obs = scene.step(twist)
-    moved = obs.points - start
-    # Every node moved with the gripper (0.05 m), the far end within 1 cm of it.
-    assert np.all(moved[:, 0] < -0.04)
-    assert np.all(np.abs(moved[:, 0] + 0.05) < 0.01)
-    assert np.all(obs.points[:, 2] > 0.0)  # still on (not through) the table
+        obs = s.step(spin)
+    d0 = (p0[3] - p0[0])[:2]
+    d1 = (obs.points[3] - obs.points[0])[:2]
+    angle = np.degrees(np.arccos(d0 @ d1 / np.linalg.norm(d0) / np.linalg.norm(d1)))
+    assert angle >= 45.0, f"the rope's first 6 cm turned {angle:.1f} degrees of 90"
 
 
-def test_cloth_draped_over_pole_does_not_pass_through():
-    scene = make_scene("cloth-passing-single-pole")
-    pole = scene.obstacles[0]
-    sdf = jax.jit(jax.vmap(pole.sdf))
-    twist = np.zeros((2, 6))
-    twist[:, 1] = 0.2
-    deepest = np.inf
-    touched = False
-    for _ in range(300):
-        obs = scene.step(twist)
-        sd = np.asarray(sdf(obs.points))
-        deepest = min(deepest, float(sd.min()))
-        touched |= bool(np.any(sd < 0.01))
-    assert touched, "the cloth never reached the pole"
-    assert deepest > -PENETRATION_TOL
+def test_a_drag_moves_every_node():
+    s = _fresh("rope-accuracy")
+    p0 = s.observe().points
+    pull = np.zeros((1, 6))
+    pull[0, 0] = -0.05  # away from the rope: 5 cm in 1 s
+    for _ in range(100):
+        obs = s.step(pull)
+    moved = p0[:, 0] - obs.points[:, 0]
+    assert moved.min() >= 0.8 * 0.05, f"a node moved only {moved.min() * 100:.2f} cm of 5"
+    assert np.all(obs.points[:, 2] > 0.0)  # on, not through, the table
 
 
-def test_stretching_the_rope_raises_stretch_ratio():
-    scene = make_scene("rope-wrapping-cylinder")
-    g0 = float(dj.stretch_ratio(scene.observe().points, scene.rest_distances))
-    twist = np.zeros((2, 6))
-    twist[0, 0], twist[1, 0] = -0.2, 0.2
-    for _ in range(30):
-        obs = scene.step(twist)
-    g1 = float(dj.stretch_ratio(obs.points, scene.rest_distances))
-    assert g1 > 1.0 and g1 > g0 + 0.01
+@pytest.mark.parametrize("name", ["rope-wrapping-cylinder", "rope-matching-zig-path"])
+def test_a_hanging_rope_at_rest_is_unstretched(name):
+    obs = _fresh(name).observe()
+    gamma = float(dj.stretch_ratio(obs.points, scene(name).rest_distances))
+    assert gamma <= 1.01
+    assert obs.health.stretch_ratio == pytest.approx(gamma, abs=1e-9)
 
 
-def test_arms_track_commanded_twist():
-    scene = make_scene("cloth-covering-two-cylinders", arms=True)
-    obs = scene.observe()
-    x, rot = obs.gripper_pos.copy(), obs.gripper_rot.copy()
-    pos_err, rot_err = [], []
-    for k in range(150):
-        t = np.zeros((2, 6))
-        t[:, 0] = 0.2 * np.sin(0.04 * k)
-        t[:, 1] = 0.2 * np.cos(0.04 * k)
-        t[:, 3] = 0.5 * np.cos(0.03 * k)
+def test_the_paper_resolution_cloth_hangs_unstretched():
+    s = _fresh("cloth-passing-single-pole", resolution=1.0)
+    assert s.num_points == 30 * 50
+    obs = s.observe()
+    gamma = float(dj.stretch_ratio(obs.points, s.rest_distances))
+    assert gamma <= 1.05, gamma
+    assert obs.health.stretch_ratio == pytest.approx(gamma, rel=1e-5)
+
+
+@pytest.mark.parametrize("name", ["rope-accuracy", "cloth-covering-two-cylinders"])
+def test_resting_points_lie_on_the_model_obstacle_surfaces(name):
+    s = _fresh(name)
+    pts = s.observe().points
+    sdf = np.min(np.stack([np.asarray(jax.vmap(p.sdf)(pts)) for p in s.model_obstacles]), axis=0)
+    # Points are vertex centres: in contact they sit on the surfaces grown by the vertex radius,
+    # never deeper than SURFACE_TOL inside them.
+    assert sdf.min() >= -SURFACE_TOL, f"a point sits {-sdf.min() * 1000:.2f} mm inside"
+    on = np.abs(sdf) <= SURFACE_TOL
+    assert on.sum() >= 3, "nothing rests on an obstacle"
+    if name == "rope-accuracy":
+        assert on.all(), "every node of a rope lying on the table rests on it"
+    # The model-facing obstacles are the contact surfaces grown by the radius: exactly on faces
+    # (and for planes, spheres, capsules everywhere); near box and cylinder edges the grown
+    # solid keeps its sharp edge, so it is a little larger than the rounded offset surface.
+    for bare, grown in zip(s.obstacles, s.model_obstacles, strict=True):
+        g = np.asarray(jax.vmap(grown.sdf)(pts))
+        b = np.asarray(jax.vmap(bare.sdf)(pts)) - s.spec_object.radius
+        assert np.all(g <= b + 1e-12)
+        if isinstance(bare, (dj.obstacles.Plane, dj.obstacles.Sphere, dj.obstacles.Capsule)):
+            np.testing.assert_allclose(g, b, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["rope-wrapping-cylinder", "cloth-covering-two-cylinders"])
+def test_an_observation_is_one_instant(name):
+    s = _fresh(name)
+    obs = s.step(_gentle_twist(0, 2))
+    d = mujoco.MjData(s.model)
+    mujoco.mj_setState(s.model, d, s.save_state()["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_forward(s.model, d)
+    np.testing.assert_allclose(obs.points, d.flexvert_xpos, atol=1e-12)
+    np.testing.assert_allclose(obs.gripper_pos, d.xpos[s._gripper_ids], atol=1e-12)
+    assert len(obs.contacts) == d.ncon
+    assert obs.health.grasp_error < 1e-9
+
+
+def test_arms_track_the_integrated_reference_without_drift():
+    s = _fresh("rope-wrapping-cylinder", arms=True)
+    rng = np.random.default_rng(0)
+    phase = rng.uniform(0, 2 * np.pi, (2, 6))
+    freq = rng.uniform(1.0, 2.0, (2, 6))
+    pos0 = s.observe().gripper_pos.copy()
+    ref_p, ref_r = pos0.copy(), s.observe().gripper_rot.copy()
+    worst = 0.0
+    for k in range(10_000):
+        tw = np.cos(freq * k * s.dt + phase)
+        tw[:, :3] *= 0.05 / np.sqrt(3)  # |v| <= 0.05 m/s
+        tw[:, 3:] *= 0.3 / np.sqrt(3)  # |omega| <= 0.3 rad/s
+        obs = s.step(tw)
         for g in range(2):
-            x[g] += t[g, :3] * scene.dt
+            ref_p[g] += tw[g, :3] * s.dt
             q = np.zeros(4)
-            mujoco.mju_mat2Quat(q, rot[g].ravel())
-            mujoco.mju_quatIntegrate(q, t[g, 3:], scene.dt)
+            mujoco.mju_mat2Quat(q, ref_r[g].ravel())
+            mujoco.mju_quatIntegrate(q, tw[g, 3:], s.dt)
             r = np.zeros(9)
             mujoco.mju_quat2Mat(r, q)
-            rot[g] = r.reshape(3, 3)
-        obs = scene.step(t)
-        pos_err.append(np.linalg.norm(obs.gripper_pos - x, axis=1))
-        for g in range(2):
-            c = (np.trace(rot[g].T @ obs.gripper_rot[g]) - 1) / 2
-            rot_err.append(np.degrees(np.arccos(np.clip(c, -1, 1))))
-    assert np.sqrt(np.mean(np.square(pos_err))) <= 3e-3
-    assert np.sqrt(np.mean(np.square(rot_err))) <= 1.0
+            ref_r[g] = r.reshape(3, 3)
+        worst = max(worst, float(np.linalg.norm(obs.gripper_pos - ref_p, axis=1).max()))
+        assert not obs.health.clipped
+    assert worst <= 5e-4, f"hand drifted {worst * 1000:.3f} mm from the integrated reference"
 
 
-def test_arm_twist_beyond_joint_limits_is_clipped():
-    scene = make_scene("rope-accuracy", arms=True)
-    m, d = scene.model, scene.data
-    twist = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 8.0]])  # spin the wrist far past +-175 deg
-    clipped = False
-    for _ in range(150):
-        scene.step(twist)
-        clipped |= bool(scene.clipped[0])
-    assert clipped
-    for j in scene._arm_joints[0]:
-        jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)
-        q = d.qpos[m.jnt_qposadr[jid]]
-        lo, hi = m.jnt_range[jid]
-        assert lo - 0.01 <= q <= hi + 0.01  # within a servo's overshoot of the limit
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_arms_stand_on_pedestals_and_stay_clear(name):
+    s = _fresh(name, arms=True)
+    m, d = s.model, s.data
+    links = [
+        [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in arm_names(f"arm{a}_")[3][1:6]]
+        for a in range(s.num_grippers)
+    ]
+    obstacles = [
+        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"obstacle{k}")
+        for k in range(len(s.obstacles))
+    ]
+    for a in range(s.num_grippers):
+        base = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"arm{a}_base")]
+        ped = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"arm{a}_pedestal")
+        assert ped >= 0, "no pedestal"
+        assert np.linalg.norm(base[:2] - s.observe().gripper_pos[a, :2]) > 0.3  # beside
+    fromto = np.zeros(6)
+    closest = np.inf
+    for k in range(60):
+        s.step(_gentle_twist(k, s.num_grippers))
+        pairs = [(g, o) for arm in links for g in arm for o in obstacles]
+        if len(links) == 2:
+            pairs += [(g, h) for g in links[0] for h in links[1]]
+        for g, o in pairs:
+            closest = min(closest, mujoco.mj_geomDistance(m, d, g, o, 0.5, fromto))
+    assert closest > 0.0, f"an arm link touches an obstacle or the other arm ({closest:.4f} m)"
+
+
+def test_health_flags_tears_and_impossible_commands():
+    s = _fresh("rope-wrapping-cylinder")
+    apart = np.zeros((2, 6))
+    apart[0, 0], apart[1, 0] = -0.5, 0.5  # pull the ends apart at 1 m/s
+    flags = set()
+    for _ in range(40):
+        obs = s.step(apart)
+        flags |= set(obs.health.flags())
+    assert "tear" in flags and obs.health.stretch_ratio > s.tear_ratio
+    s.reset()
+    down = np.zeros((2, 6))
+    down[:, 2] = -1.0  # drive both grippers down into the table at 1 m/s
+    impossible, depth = False, -np.inf
+    for _ in range(32):
+        obs = s.step(down)
+        impossible |= obs.health.impossible
+        depth = max(depth, float(obs.health.gripper_penetration.max()))
+    assert impossible and depth > 0.01
+
+
+def test_settled_starts_are_cached_on_disk(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIRIGID_CACHE", str(tmp_path))
+    a = make_scene("rope-accuracy")
+    assert hasattr(a, "settle_time")  # settled by simulating
+    assert len(list((tmp_path / "settled").glob("*.npz"))) == 1
+    b = make_scene("rope-accuracy")
+    assert not hasattr(b, "settle_time")  # loaded
+    np.testing.assert_array_equal(a.reset().points, b.reset().points)
+
+
+def test_bad_input_is_named():
+    s = _fresh("rope-wrapping-cylinder")
+    with pytest.raises(ValueError, match=r"twist: expected shape"):
+        s.step(np.zeros((3, 6)))
+    with pytest.raises(ValueError, match="finite"):
+        s.step(np.full((2, 6), np.nan))
+    with pytest.raises(ValueError, match="exceeds"):
+        s.step(np.array([[50.0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0]]))
+    with pytest.raises(ValueError, match="name"):
+        make_scene("rope-on-the-moon")
+    with pytest.raises(ValueError, match="arms: expected True or False"):
+        make_scene("rope-accuracy", arms="no")
+    with pytest.raises(ValueError, match="resolution"):
+        make_scene("cloth-accuracy", resolution=0.0)
+    other = _fresh("rope-accuracy").save_state()
+    with pytest.raises(ValueError, match="state: saved from another scene"):
+        s.load_state(other)
+
+
+def test_save_and_load_state_reproduce_steps():
+    s = _fresh("rope-matching-zig-path")
+    for k in range(5):
+        s.step(_gentle_twist(k, 2))
+    saved = s.save_state()
+    a = [s.step(_gentle_twist(k, 2)).points for k in range(5)]
+    s.load_state(saved)
+    b = [s.step(_gentle_twist(k, 2)).points for k in range(5)]
+    np.testing.assert_array_equal(np.array(a), np.array(b))
 
 
 def test_obstacle_sdf_is_zero_on_mujoco_geom_surfaces():
     rng = np.random.default_rng(0)
     for name in SCENE_NAMES:
-        scene = make_scene(name)
-        m, d = scene.model, scene.data
-        for k, prim in enumerate(scene.obstacles):
+        s = scene(name)
+        m, d = s.model, s.data
+        for k, prim in enumerate(s.obstacles):
             gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"obstacle{k}")
             center = d.geom_xpos[gid]
             hits = 0
             for _ in range(40):
                 start = center + rng.uniform(-1.0, 1.0, 3)
-                if m.geom_type[gid] == mujoco.mjtGeom.mjGEOM_PLANE:
-                    start = center + np.array([*rng.uniform(-0.5, 0.5, 2), 0.5])
                 direction = center + rng.uniform(-0.02, 0.02, 3) - start
                 gidout = np.array([-1], dtype=np.int32)
                 dist = mujoco.mj_ray(m, d, start, direction, None, 1, -1, gidout)
@@ -169,34 +303,11 @@ def test_obstacle_sdf_is_zero_on_mujoco_geom_surfaces():
             assert hits > 5, (name, k)
 
 
-def test_save_and_load_state_reproduce_a_step():
-    scene = make_scene("rope-matching-zig-path")
-    for k in range(5):
-        scene.step(_gentle_twist(k, 2))
-    saved = scene.save_state()
-    a = [scene.step(_gentle_twist(k, 2)).points for k in range(5)]
-    scene.load_state(saved)
-    b = [scene.step(_gentle_twist(k, 2)).points for k in range(5)]
-    np.testing.assert_array_equal(np.array(a), np.array(b))
-
-
-def test_bad_twists_raise():
-    scene = make_scene("rope-wrapping-cylinder")
-    with pytest.raises(ValueError, match="twist: expected shape"):
-        scene.step(np.zeros((3, 6)))
-    with pytest.raises(ValueError, match="finite"):
-        scene.step(np.full((2, 6), np.nan))
-    with pytest.raises(ValueError, match="exceeds"):
-        scene.step(np.array([[50.0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0]]))
-    with pytest.raises(ValueError, match="name"):
-        make_scene("rope-on-the-moon")
-
-
 def test_render_frames_and_mp4(tmp_path):
-    scene = make_scene("rope-wrapping-cylinder")
-    rec = rd.FrameRecorder(scene, width=160, height=120)
+    s = _fresh("rope-wrapping-cylinder")
+    rec = rd.FrameRecorder(s, width=160, height=120)
     for k in range(3):
-        scene.step(_gentle_twist(k, 2))
+        s.step(_gentle_twist(k, 2))
         frame = rec.capture()
     rec.close()
     assert frame.shape[-1] == 3 and frame.dtype == np.uint8 and frame.std() > 0

@@ -71,6 +71,7 @@ def add_iiwa(
     kp: float = 20000.0,
     actuators: bool = True,
     home: Sequence[float] | None = None,
+    tool_yaw: float = 0.0,
 ) -> None:
     """Add one arm whose base sits at ``base_pos`` (on a pedestal down to ``pedestal_bottom``).
 
@@ -78,6 +79,8 @@ def add_iiwa(
     ``home`` (7 joint angles) is baked into the links: joint value 0 is then the home pose
     (and the joint ranges are shifted by it), so the model's reference configuration -- where
     MuJoCo measures the rest state of an object attached to the hand -- has the hand at home.
+    ``tool_yaw`` turns the gripper about the flange axis (how it is mounted), to keep the wrist
+    away from its +-175 degree limit in a scene's start pose.
     """
     home_q = np.zeros(7) if home is None else np.asarray(home, dtype=float)
     base = np.asarray(base_pos, dtype=float)
@@ -132,6 +135,7 @@ def add_iiwa(
     tool = parent.add_body()
     tool.name = tool_name
     tool.pos = [0.0, 0.0, IIWA14_FLANGE + TOOL_LENGTH]
+    tool.quat = [np.cos(tool_yaw / 2), 0.0, 0.0, np.sin(tool_yaw / 2)]
     tool.gravcomp = 1.0
     site = tool.add_site()
     site.name = site_name
@@ -150,14 +154,14 @@ class ArmIK:
     """Differential IK for several arms with mink, on an arms-plus-obstacles kinematic model.
 
     Args:
-        bases: per arm ``(base_pos, yaw, pedestal_bottom)``.
+        bases: per arm ``(base_pos, yaw, pedestal_bottom, tool_yaw)``.
         obstacles: the scene's obstacle primitives (for collision-avoidance limits).
         clearance: minimum distance kept between arm links and obstacles / the other arm (m).
     """
 
     def __init__(
         self,
-        bases: Sequence[tuple[Sequence[float], float, float | None]],
+        bases: Sequence[tuple[Sequence[float], float, float | None, float]],
         obstacles: Sequence[Any],
         clearance: float = 0.02,
         posture_cost: float = 1e-3,
@@ -169,8 +173,10 @@ class ArmIK:
         self.home = [
             np.zeros(7) if home is None else np.asarray(home[g]) for g in range(len(bases))
         ]
-        for prefix, (pos, yaw, bottom), h in zip(self.prefixes, bases, self.home, strict=True):
-            add_iiwa(spec, prefix, pos, yaw, bottom, actuators=False, home=h)
+        for prefix, (pos, yaw, bottom, tool_yaw), h in zip(
+            self.prefixes, bases, self.home, strict=True
+        ):
+            add_iiwa(spec, prefix, pos, yaw, bottom, actuators=False, home=h, tool_yaw=tool_yaw)
         obstacle_geoms = []
         for k, prim in enumerate(obstacles):
             name = f"ik_obstacle{k}"

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -105,6 +106,7 @@ class SceneConfig:
     tear_ratio: float | None = None  # stretch ratio flagged as a tear (default 1.2 gamma_s)
     arms: bool = False
     arm_bases: tuple[tuple[tuple[float, float, float], float], ...] = ()  # (pos, yaw) per arm
+    arm_tool_yaw: tuple[float, ...] = ()  # gripper mounting angle per arm (default 0)
     pedestal_bottom: float = 0.0
     floor: float | None = None  # z of a ground plane, if any
 
@@ -359,7 +361,11 @@ class Scene:
             flex.vertbody = vb
             flex.vert = vert.ravel()
         self.mjspec = spec
-        self.model = spec.compile()
+        with warnings.catch_warnings():
+            # MuJoCo 4.0.1 warns that an elastic cloth "has no equality constraints or passive
+            # forces" although its elasticity is a passive force (a known false warning).
+            warnings.filterwarnings("ignore", message=".*is not rigid and has no equality")
+            self.model = spec.compile()
         m = self.model
         ev = m.flex_edge.reshape(-1, 2)
         lengths = np.linalg.norm(rest[ev[:, 0]] - rest[ev[:, 1]], axis=1)
@@ -421,7 +427,11 @@ class Scene:
                 f"arm_bases: expected one (position, yaw) per gripper ({self.num_grippers}), "
                 f"got {len(cfg.arm_bases)}"
             )
-        bases = [(pos, yaw, cfg.pedestal_bottom) for pos, yaw in cfg.arm_bases]
+        tool_yaw = cfg.arm_tool_yaw or (0.0,) * len(cfg.arm_bases)
+        bases = [
+            (pos, yaw, cfg.pedestal_bottom, ty)
+            for (pos, yaw), ty in zip(cfg.arm_bases, tool_yaw, strict=True)
+        ]
         # 1) Where the arms must start: IK from a generic elbow-up posture.
         generic = [np.array([0.0, 0.5, 0.0, -1.5, 0.0, 1.0, 0.0]) for _ in bases]
         targets = list(zip(self._initial_gripper_pos, self._initial_gripper_rot, strict=True))
@@ -431,9 +441,9 @@ class Scene:
         # at the initial gripper poses.
         self._ik = ArmIK(bases, self.obstacles, home=home)
         self._home_q = [np.zeros(7) for _ in bases]
-        for g, (pos, yaw, bottom) in enumerate(bases):
+        for g, (pos, yaw, bottom, ty) in enumerate(bases):
             prefix = f"arm{g}_"
-            add_iiwa(spec, prefix, pos, yaw, bottom, home=home[g])
+            add_iiwa(spec, prefix, pos, yaw, bottom, home=home[g], tool_yaw=ty)
             self._gripper_bodies.append(arm_names(prefix)[1])
 
     # -- settled starts ----------------------------------------------------------------------

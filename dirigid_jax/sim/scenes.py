@@ -70,7 +70,7 @@ def rope_wrapping_cylinder(arms: bool, resolution: float) -> SceneConfig:
     # (0, 0.1575, 1.05), r 0.15, h 0.7. Shifted down by 0.7 m.
     rope = _rope_config(29, (0.06 - 0.28, 0.0, 0.3), (1.0, 0.0, 0.0), HANGING_SAG)
     obstacles = (
-        table((0.0, 0.0, 0.0), 0.6, 0.6),
+        table((0.0, 0.05, 0.0), 0.6, 0.4),
         ob.Cylinder([0.0, 0.1575, 0.35], [0, 0, 1], 0.15, 0.35),
     )
     ends = _ends(rope)
@@ -81,7 +81,7 @@ def rope_wrapping_cylinder(arms: bool, resolution: float) -> SceneConfig:
         obstacles,
         gamma_s=1.10,
         arms=arms,
-        arm_bases=tuple(((e[0], -0.75, 0.0), np.pi / 2) for e in ends),
+        arm_bases=tuple(((e[0], -0.5, 0.0), np.pi / 2) for e in ends),
         pedestal_bottom=-0.75,
     )
 
@@ -103,6 +103,7 @@ def rope_matching_zig_path(arms: bool, resolution: float) -> SceneConfig:
         gamma_s=1.15,
         arms=arms,
         arm_bases=tuple(((0.0, e[1], 0.4), 0.0) for e in ends),
+        arm_tool_yaw=(np.pi, np.pi),
         pedestal_bottom=0.0,
         floor=0.0,
     )
@@ -127,7 +128,7 @@ def cloth_passing_single_pole(arms: bool, resolution: float) -> SceneConfig:
         gamma_s=1.1667,
         grasp_radius=CLOTH_GRASP_RADIUS,
         arms=arms,
-        arm_bases=(((0.45, -0.55, 0.0), 3 * np.pi / 4), ((0.45, 0.55, 0.0), -3 * np.pi / 4)),
+        arm_bases=(((0.45, -0.55, 0.2), 3 * np.pi / 4), ((0.45, 0.55, 0.2), -3 * np.pi / 4)),
         pedestal_bottom=0.0,
         floor=0.0,
     )
@@ -158,7 +159,7 @@ def cloth_covering_two_cylinders(arms: bool, resolution: float) -> SceneConfig:
 
 def rope_accuracy(arms: bool, resolution: float) -> SceneConfig:
     rope = _rope_config(39, (-0.38, 0.0, 0.005), (1.0, 0.0, 0.0))
-    obstacles = (table((0.0, 0.0, 0.0), 1.0, 0.6),)
+    obstacles = (table((0.0, 0.0, 0.0), 1.0, 0.35),)
     end = _ends(rope)[:1]
     return SceneConfig(
         "rope-accuracy",
@@ -167,7 +168,7 @@ def rope_accuracy(arms: bool, resolution: float) -> SceneConfig:
         obstacles,
         gamma_s=1.10,
         arms=arms,
-        arm_bases=(((-0.38, -0.75, 0.0), np.pi / 2),),
+        arm_bases=(((-0.38, -0.45, 0.0), np.pi / 2),),
         pedestal_bottom=-0.75,
     )
 
@@ -175,7 +176,7 @@ def rope_accuracy(arms: bool, resolution: float) -> SceneConfig:
 def cloth_accuracy(arms: bool, resolution: float) -> SceneConfig:
     cloth = ClothSpec(count=(30, 50), size=(0.3, 0.5), origin=(-0.15, -0.25, 0.004))
     cloth = cloth.with_resolution(resolution)
-    obstacles = (table((0.0, 0.0, 0.0), 1.0, 0.7),)
+    obstacles = (table((0.25, 0.0, 0.0), 0.8, 0.7),)
     corners = _cloth_corners(cloth)
     return SceneConfig(
         "cloth-accuracy",
@@ -186,6 +187,7 @@ def cloth_accuracy(arms: bool, resolution: float) -> SceneConfig:
         grasp_radius=CLOTH_GRASP_RADIUS,
         arms=arms,
         arm_bases=(((-0.75, -0.45, 0.0), 0.0), ((-0.75, 0.45, 0.0), 0.0)),
+        arm_tool_yaw=(0.0, np.pi),
         pedestal_bottom=-0.75,
     )
 
