@@ -2,10 +2,11 @@
 
     python benchmarks/sim_step.py --out FILE.json [--quick] [--mjx-batch 4096]
 
-Every scene of DESIGN §7, free grippers and iiwa-style arms, C MuJoCo with flex. With
-``--mjx-batch N`` also the MJX capsule-chain rope (29 links): N copies stepped together, against
-C MuJoCo stepping the same chain one copy at a time. The paper's Bullet figures are stored
-alongside (0.686 ms rope, 19.29 ms cloth of 1500 nodes).
+Every scene, free grippers and iiwa-style arms, C MuJoCo with elastic flexes (the 0.3 x 0.5 m
+cloths at the paper's 30 x 50), each at rest (zero twist: a hanging cloth) and moving (a gentle
+twist). With ``--mjx-batch N`` also the MJX capsule-chain rope (29 links): N copies stepped
+together, against C MuJoCo stepping the same chain one copy at a time. The paper's Bullet
+figures (0.686 ms rope, 19.29 ms cloth of 1500 nodes) sit alongside, with our ratio to them.
 """
 
 from __future__ import annotations
@@ -26,22 +27,40 @@ from dirigid_jax.sim import SCENE_NAMES, make_scene
 PAPER_BULLET_MS = {"rope": 0.686, "cloth_1500_nodes": 19.29}
 
 
-def time_scene(name: str, arms: bool, steps: int) -> dict:
-    scene = make_scene(name, arms=arms)
+def _median_ms(scene, twist_fn, steps: int) -> float:  # type: ignore[no-untyped-def]
     times = []
     for k in range(steps):
-        t = np.zeros((scene.num_grippers, 6))
-        t[:, 1] = 0.1 * np.cos(0.02 * k)
-        t[:, 5] = 0.2 * np.sin(0.01 * k)
+        t = twist_fn(k)
         t0 = time.perf_counter()
         scene.step(t)
         times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def time_scene(name: str, arms: bool, steps: int) -> dict:
+    scene = make_scene(name, arms=arms)
+    scene.reset()
+    g = scene.num_grippers
+
+    def gentle(k: int) -> np.ndarray:
+        t = np.zeros((g, 6))
+        t[:, 1] = 0.1 * np.cos(0.02 * k)
+        t[:, 5] = 0.2 * np.sin(0.01 * k)
+        return t
+
+    still = _median_ms(scene, lambda k: np.zeros((g, 6)), steps)
+    scene.reset()
+    moving = _median_ms(scene, gentle, steps)
+    bullet = PAPER_BULLET_MS["rope"] if scene.is_rope else PAPER_BULLET_MS["cloth_1500_nodes"]
     return {
         "scene": name,
         "arms": arms,
         "points": scene.num_points,
         "physics_steps_per_control_step": scene.substeps,
-        "ms_per_control_step": float(np.median(times) * 1e3),
+        "ms_per_control_step_at_rest": still,
+        "ms_per_control_step_moving": moving,
+        "paper_bullet_ms": bullet,
+        "ratio_to_bullet_moving": moving / bullet,
     }
 
 
@@ -94,7 +113,10 @@ def main(argv=None) -> int:
                 cases.append(row)
                 print(
                     f"{name:30s} arms={arms!s:5s} P={row['points']:4d} "
-                    f"{row['ms_per_control_step']:8.2f} ms / control step"
+                    f"at rest {row['ms_per_control_step_at_rest']:7.2f} ms, moving "
+                    f"{row['ms_per_control_step_moving']:7.2f} ms / control step "
+                    f"({row['ratio_to_bullet_moving']:.2f}x the paper's Bullet)",
+                    flush=True,
                 )
     payload = {
         "benchmark": "sim_step",

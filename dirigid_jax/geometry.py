@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 # A point is "held" by a gripper when its rest distance to the gripper's grasp set is below this
-# (DESIGN §4: rho < 1e-5 m).
+# (rho < 1e-5 m; docs/models.md).
 HELD_DISTANCE = 1e-5
 
 
@@ -204,7 +204,7 @@ class GraspGeometry:
 
 
 def grasp_geometry(rest_distances: Float[Array, "P P"], grasp: Bool[Array, "G P"]) -> GraspGeometry:
-    """c(i, g) = argmin_{j held by g} rest[i, j], rho = that minimum, theta from DESIGN §4.
+    """c(i, g) = argmin_{j held by g} rest[i, j], rho = that minimum, theta as in docs/models.md.
 
     theta_ig is proportional to 1 / rho_ig and sums to 1 over grippers; a point held by gripper g
     (rho < 1e-5) has theta = 1 for g, split equally if several grippers hold it.
@@ -355,7 +355,7 @@ def soft_stretch_ratio(
 
 
 # ----------------------------------------------------------------------------------------------
-# Stretching-avoidance vectors (DESIGN §5)
+# Stretching-avoidance vectors (Eq. 12-13; docs/controllers.md)
 # ----------------------------------------------------------------------------------------------
 
 

@@ -9,11 +9,11 @@ Static description and changing state are separate frozen pytrees:
   can be differentiated and fitted).
 
 ``predict_velocities`` is the pure, unvalidated function for use inside jitted code;
-:func:`predict` and :func:`batch_predict` are the validated, jitted public entry points. The DESIGN
-§8 functions :func:`directional_rigidity_jacobian` and :func:`diminishing_rigidity_jacobian` build
+:func:`predict` and :func:`batch_predict` are the validated, jitted public entry points. The
+raw-array functions :func:`directional_rigidity_jacobian` and :func:`diminishing_rigidity_jacobian` build
 the explicit (3P, 6G) Jacobians from raw arrays.
 
-Conventions (DESIGN §3): twist[g] = [v, omega], v in the world frame, omega in the gripper frame;
+Conventions (``docs/conventions.md``): twist[g] = [v, omega], v in the world frame, omega in the gripper frame;
 ``J_r`` columns are ``R_g[:, n] x r`` with the rigid lever arm ``r = p_i - x_g``, so
 ``J_r @ omega = (R_g omega) x r``.
 """
@@ -52,7 +52,7 @@ __all__ = [
     "predict_velocities",
 ]
 
-# DESIGN §4: the direction cosine is taken as 1 when |d| or |v| is at most this (metres, m/s).
+# The direction cosine is taken as 1 when |d| or |v| is at most this (metres, m/s).
 DIRECTION_EPS = 1e-6
 
 
@@ -61,7 +61,7 @@ class DeformableObject:
     """Static description of a grasped object: rest distances, grasp and grasp geometry.
 
     Build it with :meth:`create`, which validates its arguments and computes c(i, g), rho and
-    theta once (DESIGN §3-4 conventions; see ``docs/conventions.md``).
+    theta once (conventions: ``docs/conventions.md``).
     """
 
     rest_distances: Float[Array, "P P"]
@@ -164,7 +164,7 @@ Model: TypeAlias = DirectionalRigidity | DiminishingRigidity
 def _weights(
     params: DirectionalRigidity, rho: Array, nd: Array, nv: Array, dv: Array
 ) -> tuple[Array, Array, Array]:
-    """alpha, beta, w_r (elementwise, any shape) from rho, |d|, |v| and d . v (DESIGN §4)."""
+    """alpha, beta, w_r (elementwise, any shape) from rho, |d|, |v| and d . v (Eq. 8; docs/models.md)."""
     valid = (nd > DIRECTION_EPS) & (nv > DIRECTION_EPS)
     cos = jnp.where(valid, dv / jnp.where(valid, nd * nv, 1.0), 1.0)
     alpha = jnp.exp(params.k_g * rho * (cos - 1.0))
@@ -458,7 +458,7 @@ def batch_predict(
 
 
 # ----------------------------------------------------------------------------------------------
-# DESIGN §8: explicit Jacobians from raw arrays
+# Explicit Jacobians from raw arrays
 # ----------------------------------------------------------------------------------------------
 
 
@@ -548,7 +548,7 @@ def directional_rigidity_jacobian(
     k_D: Any = 10.0,
     k_r: Any = 20.0,
 ) -> Float[Array, "3P 6G"]:
-    """J(q, qdot, P) of the directional-rigidity model (Eq. 6-8, DESIGN §4), shape (3P, 6G)."""
+    """J(q, qdot, P) of the directional-rigidity model (Eq. 6-8), shape (3P, 6G)."""
     dims, p, rest, g, x, r = _raw_inputs(points, rest_distances, grasp, gripper_pos, gripper_rot)
     t = _checks.array("twist", _twist("twist", twist, dims["G"]), ("G", 6), dims)
     return _directional_jacobian(
@@ -573,7 +573,7 @@ def diminishing_rigidity_jacobian(
     k_trans: Any = 10.0,
     k_rot: Any = 10.0,
 ) -> Float[Array, "3P 6G"]:
-    """J(q, P) of the diminishing-rigidity benchmark (Berenson 2013, DESIGN §4), shape (3P, 6G)."""
+    """J(q, P) of the diminishing-rigidity benchmark (Berenson 2013), shape (3P, 6G)."""
     _, p, rest, g, x, r = _raw_inputs(points, rest_distances, grasp, gripper_pos, gripper_rot)
     return _diminishing_jacobian(
         p, rest, g, x, r, _checks.scalar("k_trans", k_trans), _checks.scalar("k_rot", k_rot)

@@ -424,7 +424,7 @@ _project_jit = jax.jit(project_velocities)
 def project_onto_obstacles(
     points: Float[Array, "P 3"], pdot: Float[Array, "P 3"], obstacles: Any, dt: float
 ) -> Float[Array, "P 3"]:
-    """Obstacle-penetration projection of predicted point velocities (paper Eq. 9, DESIGN §4).
+    """Obstacle-penetration projection of predicted point velocities (paper Eq. 9; docs/models.md).
 
     With the predicted step ``delta_i = pdot_i * dt``: if the segment ``p_i -> p_i + delta_i``
     enters an obstacle at fraction ``lambda_i`` in [0, 1) (0 for a point on or inside the surface

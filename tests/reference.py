@@ -1,4 +1,4 @@
-"""Straightforward NumPy references written from DESIGN §4-5 with explicit loops.
+"""Straightforward NumPy references written from the formulas of docs/models.md with explicit loops.
 
 Nothing here imports dirigid_jax: these are the independent implementations the library is
 compared against.

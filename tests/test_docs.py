@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -15,15 +16,59 @@ from nbclient import NotebookClient
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_readme_example_runs():
-    text = (ROOT / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert blocks, "README has no python example"
-    code = blocks[0]
-    assert len(code.strip().splitlines()) <= 20
+def _python_blocks(path: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", path.read_text(), flags=re.S)
+
+
+README_BLOCKS = _python_blocks(ROOT / "README.md")
+
+
+@pytest.mark.parametrize("k", range(len(README_BLOCKS)), ids=lambda k: f"readme-block-{k}")
+def test_every_readme_snippet_runs_on_its_own(k, tmp_path):
+    code = README_BLOCKS[k]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+        env=env,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+
+
+def test_readme_usage_example_solves_with_a_nonzero_command():
+    code = README_BLOCKS[0]
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert "(29, 3)" in out.stdout
+    assert "SOLVED" in out.stdout and "(29, 3)" in out.stdout
+
+
+def test_docs_build_in_strict_mode(tmp_path):
+    pytest.importorskip("mkdocs")
+    out = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-d", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert (tmp_path / "site" / "api" / "index.html").exists()
+
+
+def test_no_reference_to_files_outside_the_repository():
+    pattern = re.compile(r"DESIGN\.md|TASKS\.md|\.\./shared|DESIGN §")
+    for path in [
+        *ROOT.glob("dirigid_jax/**/*.py"),
+        *ROOT.glob("docs/*.md"),
+        ROOT / "README.md",
+        *ROOT.glob("notebooks/*.ipynb"),
+        *ROOT.glob("benchmarks/*.py"),
+    ]:
+        assert not pattern.search(path.read_text()), path
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "notebooks").glob("*.ipynb")), ids=lambda p: p.name)

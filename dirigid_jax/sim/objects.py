@@ -51,6 +51,7 @@ class RopeSpec:
     # ends in the air needs slack: an inextensible rope pinned at its full length apart could
     # only hang by stretching.
     sag: float = 0.0
+    physics_dt: float = 0.005  # s
 
     kind = "rope"
 
@@ -133,6 +134,11 @@ class ClothSpec:
     damping: float = 0.0
     drag: float = 3.0  # air drag per unit mass, 1/s
     hang_from_y_min: bool = False  # start folded down from the y = y_min edge (else flat)
+    # Simulation options (the option table in docs/ground_truth.md compares alternatives).
+    edge_equality: bool = False  # inextensible edges as equality constraints (else elastic only)
+    physics_dt: float = 0.01  # s
+    solver: str = "CG"  # CG (with pyramidal cones MuJoCo preconditions the flex) or Newton
+    iterations: int = 60  # solver iterations (flex metric solve and constraints)
 
     kind = "cloth"
 

@@ -66,9 +66,6 @@ __all__ = [
 ]
 
 CONTROL_DT = 0.01  # s
-ROPE_PHYSICS_DT = 0.005  # s: 2 substeps per control step
-CLOTH_PHYSICS_DT = 0.01  # s: 1 substep
-CLOTH_ITERATIONS = 60  # CG iterations (flex metric solve and constraints); fewer left jitter
 HELD_MASS_FACTOR = 1000.0  # prescribed cloth vertices are this much heavier
 GRIPPER_RADIUS = 0.012  # m, the gripper's own size (for penetration checks)
 # Free (kinematic) grippers are heavy: within a physics step the constraint solve would otherwise
@@ -217,7 +214,7 @@ class Scene:
         self.dt = CONTROL_DT
         self.arms = bool(config.arms)
         self.is_rope = isinstance(config.obj, RopeSpec)
-        self.physics_dt = ROPE_PHYSICS_DT if self.is_rope else CLOTH_PHYSICS_DT
+        self.physics_dt = float(config.obj.physics_dt)
         self.substeps = round(CONTROL_DT / self.physics_dt)
         self.obstacles = tuple(ob.as_primitives(config.obstacles))
         self.model_obstacles = tuple(inflate(p, config.obj.radius) for p in self.obstacles)
@@ -286,19 +283,26 @@ class Scene:
 </mujoco>"""
         nx, ny = o.count
         sx, sy = o.size[0] / (nx - 1), o.size[1] / (ny - 1)
+        edge = '<edge equality="true" solref="0.004 1"/>' if o.edge_equality else ""
+        elastic = (
+            f"""<elasticity young="{o.young}" poisson="0" thickness="{o.thickness}"
+                  elastic2d="{o.elastic2d}" damping="{o.damping}"/>"""
+            if o.elastic2d != "none"
+            else ""
+        )
         return f"""
 <mujoco model="{self.name}">
   <compiler angle="radian"/>
-  <option timestep="{ph}" integrator="discrete" solver="CG" cone="pyramidal"
-          iterations="{CLOTH_ITERATIONS}" tolerance="1e-10"/>
+  <option timestep="{ph}" integrator="discrete" solver="{o.solver}" cone="pyramidal"
+          iterations="{o.iterations}" tolerance="1e-10"/>
   <size memory="512M"/>
   <visual><global offwidth="640" offheight="480"/></visual>
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1" directional="true"/>
     <flexcomp name="obj" type="grid" count="{nx} {ny} 1" spacing="{sx} {sy} {sx}"
               pos="0 0 0" radius="{o.radius}" dim="2" mass="{o.mass}" rgba="0.2 0.4 0.9 1">
-      <elasticity young="{o.young}" poisson="0" thickness="{o.thickness}"
-                  elastic2d="{o.elastic2d}" damping="{o.damping}"/>
+      {elastic}
+      {edge}
       <contact condim="3" solref="0.005 1" friction="{o.friction}" selfcollide="none"/>
     </flexcomp>
   </worldbody>

@@ -1,0 +1,127 @@
+"""Cloth simulation options compared side by side in one run (the table in docs/ground_truth.md).
+
+    python benchmarks/cloth_options.py --out FILE.json [--quick]
+
+Each option builds the paper-resolution (30 x 50) cloth three ways and measures:
+
+* hanging: cloth-passing-single-pole settled at rest -- ms per control step (zero twist), the
+  stretch ratio (Eq. 11) and the largest edge strain;
+* on the table: cloth-accuracy dragged along the table at 0.1 m/s -- ms per control step;
+* penetration: the single-pole cloth pulled across its pole (0.2 m/s, 1.5 s) and the 20 x 20
+  cloth of cloth-covering-two-cylinders dragged down over its cylinders -- the deepest vertex
+  centre inside the model-facing obstacle (the contact surface grown by the vertex radius),
+  while the cloth is intact (stretch ratio below the scene's tear ratio); beyond it the
+  infinitely strong grippers pull the overstretched cloth through the pole (reported apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _timing
+
+from dirigid_jax.sim import Scene, scene_config
+from dirigid_jax.sim.scene import _min_distance
+
+OPTIONS = {
+    "membrane E=2e6 (default)": {},
+    "membrane + bending (elastic2d=both)": {"elastic2d": "both"},
+    "membrane, 5 ms physics step": {"physics_dt": 0.005},
+    "membrane E=1e6": {"young": 1e6},
+    "membrane, Newton solver": {"solver": "Newton"},
+    "edge equality, no elasticity": {"elastic2d": "none", "edge_equality": True},
+}
+
+
+def _scene(name: str, change: dict, resolution: float = 1.0) -> Scene:
+    cfg = scene_config(name, resolution=resolution)
+    return Scene(dataclasses.replace(cfg, obj=dataclasses.replace(cfg.obj, **change)))
+
+
+def _median_ms(scene: Scene, twist: np.ndarray, steps: int) -> float:
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        scene.step(twist)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def _depth(scene: Scene, points: np.ndarray) -> float:
+    return float(-_min_distance(scene.model_obstacles, points).min())
+
+
+def measure(change: dict, steps: int) -> dict:
+    s = _scene("cloth-passing-single-pole", change)
+    obs = s.reset()
+    ev = s.edges
+    rest = np.linalg.norm(s.rest_positions[ev[:, 0]] - s.rest_positions[ev[:, 1]], axis=1)
+    strain = np.linalg.norm(obs.points[ev[:, 0]] - obs.points[ev[:, 1]], axis=1) / rest - 1
+    row = {
+        "hanging_ms": _median_ms(s, np.zeros((2, 6)), steps),
+        "hanging_stretch_ratio": obs.health.stretch_ratio,
+        "hanging_max_edge_strain": float(np.abs(strain).max()),
+        "settle_s": getattr(s, "settle_time", None),
+    }
+    s.reset()
+    pull = np.zeros((2, 6))
+    pull[:, 0] = -0.2  # across the pole at x = 0
+    deepest, after = -np.inf, -np.inf
+    for _ in range(150):
+        o = s.step(pull)
+        if o.health.stretch_ratio <= s.tear_ratio:
+            deepest = max(deepest, _depth(s, o.points))
+        else:  # MuJoCo does not tear: an overstretched cloth is pulled through the pole
+            after = max(after, _depth(s, o.points))
+    row["pole_penetration_m"] = deepest
+    row["pole_penetration_after_tear_m"] = after
+    t = _scene("cloth-accuracy", change)
+    t.reset()
+    drag = np.zeros((2, 6))
+    drag[:, 0] = -0.1
+    row["table_ms"] = _median_ms(t, drag, steps)
+    c = _scene("cloth-covering-two-cylinders", change)
+    c.reset()
+    down = np.zeros((2, 6))
+    down[:, 0], down[:, 2] = -0.1, -0.05
+    deepest = -np.inf
+    for _ in range(100):
+        o = c.step(down)
+        deepest = max(deepest, _depth(c, o.points))
+    row["cylinder_penetration_m"] = deepest
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="JSON file to write")
+    ap.add_argument("--quick", action="store_true", help="fewer timed steps")
+    args = ap.parse_args(argv)
+    steps = 10 if args.quick else 40
+    rows = []
+    for label, change in OPTIONS.items():
+        row = {"option": label, "change": change, **measure(change, steps)}
+        rows.append(row)
+        print(
+            f"{label:40s} hanging {row['hanging_ms']:6.1f} ms  table {row['table_ms']:6.1f} ms  "
+            f"gamma {row['hanging_stretch_ratio']:.4f}  strain {row['hanging_max_edge_strain']:.2%}  "
+            f"pole {row['pole_penetration_m'] * 1000:5.1f} mm (after tear "
+            f"{row['pole_penetration_after_tear_m'] * 1000:5.1f})  cyl "
+            f"{row['cylinder_penetration_m'] * 1000:5.1f} mm",
+            flush=True,
+        )
+    _timing.write_json(
+        args.out, {"benchmark": "cloth_options", "machine": _timing.machine(), "options": rows}
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
