@@ -41,8 +41,10 @@ __all__ = [
     "Union",
     "as_primitives",
     "distance_and_normal",
+    "from_description",
     "project_onto_obstacles",
     "project_velocities",
+    "to_description",
     "union",
 ]
 
@@ -437,3 +439,40 @@ def project_onto_obstacles(
     step = _checks.scalar("dt", dt, minimum=0.0, strict=True)
     as_primitives(obstacles)
     return _project_jit(pts, vel, obstacles, step)
+
+
+_FIELDS = {
+    "Sphere": ("center", "radius"),
+    "Plane": ("point", "normal"),
+    "Box": ("center", "half_extents", "rotation"),
+    "Capsule": ("a", "b", "radius"),
+    "Cylinder": ("center", "axis", "radius", "half_length"),
+}
+
+
+def to_description(obstacles: Any) -> list[dict[str, Any]]:
+    """A JSON-ready description of obstacles (a list of {"type": ..., field: values})."""
+    out = []
+    for p in as_primitives(obstacles):
+        name = type(p).__name__
+        out.append({"type": name, **{f: np.asarray(getattr(p, f)).tolist() for f in _FIELDS[name]}})
+    return out
+
+
+def from_description(description: Any) -> tuple[Primitive, ...]:
+    """Rebuild obstacles from :func:`to_description`'s output (validated like any constructor)."""
+    if not isinstance(description, (list, tuple)):
+        raise ValueError("description: expected a list of obstacle dicts")
+    types = {"Sphere": Sphere, "Plane": Plane, "Box": Box, "Capsule": Capsule, "Cylinder": Cylinder}
+    out = []
+    for k, d in enumerate(description):
+        if not isinstance(d, dict) or d.get("type") not in types:
+            raise ValueError(
+                f"description[{k}]: expected a dict with type in {sorted(types)}, got {d!r}"
+            )
+        fields = _FIELDS[d["type"]]
+        missing = [f for f in fields if f not in d]
+        if missing:
+            raise ValueError(f"description[{k}]: missing field(s) {missing}")
+        out.append(types[d["type"]](*(np.asarray(d[f], dtype=float) for f in fields)))
+    return tuple(out)

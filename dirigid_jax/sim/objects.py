@@ -4,7 +4,8 @@ Rope (:class:`RopeSpec`): a MuJoCo 1-D ``flexcomp`` with ``<elasticity>`` -- a d
 rod with bending and torsion -- and inextensible edges (an edge equality constraint). Defaults
 describe a soft cotton-like rope of 1 cm diameter: Young's modulus 5e5 Pa (bending stiffness
 EI = E pi r^4 / 4 = 2.5e-4 N m^2), linear density 0.061 kg/m (760 kg/m^3), friction 1.0 against
-the table (MuJoCo uses the larger of the two coefficients in a contact). Its rest shape carries a
+a table and 0.5 against smooth poles and boxes (MuJoCo uses the larger of the two coefficients in
+a contact, so the rope's own is 0.3 and each surface sets its pair's friction). Its rest shape carries a
 small seeded lateral deviation from the straight line (``deviation`` m, a few smooth modes), as
 every real rope does, so that an axial push buckles it deterministically.
 
@@ -40,7 +41,7 @@ class RopeSpec:
     radius: float = 0.005  # m, 1 cm diameter
     young: float = 5e5  # Pa
     linear_density: float = 0.061  # kg/m
-    friction: float = 1.0
+    friction: float = 0.3  # the rope's own; a contact takes the larger of the two surfaces'
     damping: float = 0.0  # rod (Rayleigh) damping of the elasticity, s
     drag: float = 1.0  # air drag per unit mass, 1/s
     deviation: float = 0.001  # m, amplitude of the seeded rest-shape deviation
@@ -130,7 +131,7 @@ class ClothSpec:
     thickness: float = 0.001  # m
     elastic2d: str = "stretch"  # "stretch" (membrane) or "both" (membrane + bending)
     mass: float = 0.1  # kg
-    friction: float = 0.8
+    friction: float = 0.3  # the cloth's own (see RopeSpec.friction)
     damping: float = 0.0
     drag: float = 3.0  # air drag per unit mass, 1/s
     hang_from_y_min: bool = False  # start folded down from the y = y_min edge (else flat)

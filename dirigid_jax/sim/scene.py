@@ -106,6 +106,10 @@ class SceneConfig:
     arm_tool_yaw: tuple[float, ...] = ()  # gripper mounting angle per arm (default 0)
     pedestal_bottom: float = 0.0
     floor: float | None = None  # z of a ground plane, if any
+    # Friction coefficient of each obstacle's surface (default 0.5, a smooth pole or box; tables
+    # 1.0). MuJoCo uses the larger of the two coefficients in a contact, so the object's own
+    # coefficient is kept low and each surface sets its pair's friction.
+    frictions: tuple[float, ...] = ()
 
 
 @dataclass
@@ -326,8 +330,9 @@ class Scene:
             floor.size = [0.0, 0.0, 0.05]
             floor.pos = [0.0, 0.0, self.config.floor]
             floor.rgba = [0.85, 0.85, 0.85, 1.0]
-        for k, prim in enumerate(self.obstacles):
-            add_obstacle_geom(spec.worldbody, prim, f"obstacle{k}")
+        frictions = self.config.frictions or (0.5,) * len(self.obstacles)
+        for k, (prim, mu) in enumerate(zip(self.obstacles, frictions, strict=True)):
+            add_obstacle_geom(spec.worldbody, prim, f"obstacle{k}", friction=mu)
         self._gripper_bodies: list[str] = []
         self._ik: ArmIK | None = None
         if self.arms:

@@ -42,6 +42,9 @@ SCENE_NAMES = (
 
 # Cloth grippers hold every vertex within this radius of their centre (as in the paper).
 CLOTH_GRASP_RADIUS = 0.03
+# Friction of the surfaces (a contact takes the larger coefficient: the objects' own are low).
+TABLE_FRICTION = 1.0  # rope or cloth on a wooden table
+POLE_FRICTION = 0.5  # on a smooth pole, cylinder or box
 
 
 # Two-gripper ropes in the air rest on a gentle arc of this sagitta (m): slack, so that they hang
@@ -80,6 +83,7 @@ def rope_wrapping_cylinder(arms: bool, resolution: float) -> SceneConfig:
         ends,
         obstacles,
         gamma_s=1.10,
+        frictions=(TABLE_FRICTION, POLE_FRICTION),
         arms=arms,
         arm_bases=tuple(((e[0], -0.5, 0.0), np.pi / 2) for e in ends),
         pedestal_bottom=-0.75,
@@ -126,6 +130,7 @@ def cloth_passing_single_pole(arms: bool, resolution: float) -> SceneConfig:
         corners,
         poles + tables,
         gamma_s=1.1667,
+        frictions=(POLE_FRICTION,) * 3 + (TABLE_FRICTION,) * 3,
         grasp_radius=CLOTH_GRASP_RADIUS,
         arms=arms,
         arm_bases=(((0.45, -0.55, 0.2), 3 * np.pi / 4), ((0.45, 0.55, 0.2), -3 * np.pi / 4)),
@@ -167,6 +172,7 @@ def rope_accuracy(arms: bool, resolution: float) -> SceneConfig:
         end,
         obstacles,
         gamma_s=1.10,
+        frictions=(TABLE_FRICTION,),
         arms=arms,
         arm_bases=(((-0.38, -0.45, 0.0), np.pi / 2),),
         pedestal_bottom=-0.75,
@@ -185,6 +191,7 @@ def cloth_accuracy(arms: bool, resolution: float) -> SceneConfig:
         obstacles,
         gamma_s=1.1667,
         grasp_radius=CLOTH_GRASP_RADIUS,
+        frictions=(TABLE_FRICTION,),
         arms=arms,
         arm_bases=(((-0.75, -0.45, 0.0), 0.0), ((-0.75, 0.45, 0.0), 0.0)),
         arm_tool_yaw=(0.0, np.pi),
