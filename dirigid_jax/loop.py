@@ -141,7 +141,7 @@ def paper_controller(
         return NewLoopController(ctrl, "new" if s_s is None else f"new_s{s_s:g}")
     if kind == "benchmark":
         k = 10.0 if scene.is_rope else 14.0
-        settings = BenchmarkSettings(
+        bench_settings = BenchmarkSettings(
             dt=scene.dt,
             dq_max=0.002,
             gamma_s=scene.gamma_s,
@@ -153,7 +153,7 @@ def paper_controller(
             scene.rest_positions,
             params=params or DiminishingRigidity(k, k),
             obstacles=scene.obstacles,
-            settings=settings,
+            settings=bench_settings,
         )
         return BenchmarkLoopController(bench)
     raise ValueError(f"kind: expected 'new' or 'benchmark', got {kind!r}")

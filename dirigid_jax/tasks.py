@@ -381,7 +381,7 @@ def trilinear(
     u = jnp.clip(u, 0.0, (shape - 1).astype(u.dtype) - 1e-6)
     i0 = jnp.floor(u).astype(jnp.int32)
     f = u - i0
-    out = 0.0
+    out = jnp.zeros(grid.shape[0], dtype=grid.dtype)
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):

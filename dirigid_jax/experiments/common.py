@@ -72,7 +72,7 @@ def load_params(path: str | Path | None, kind: str) -> Any:
     return DiminishingRigidity(values["k_trans"], values["k_rot"])
 
 
-def series(values: Sequence[float], dt: float, every: int = 1) -> dict[str, list[float]]:
+def series(values: Sequence[float], dt: float, every: int = 1) -> dict[str, list[float | None]]:
     """A time series for the JSON: ``{"t": [...], "v": [...]}`` (every ``every``-th sample)."""
     v = np.asarray(values, dtype=float)[::every]
     t = np.arange(len(values))[::every] * dt

@@ -58,7 +58,7 @@ def _rope_cylinder(scene: Scene) -> TaskSpec:
 
 
 def _rope_zig(scene: Scene) -> TaskSpec:
-    boxes = [np.asarray(b.center) for b in scene.obstacles]
+    boxes = [np.asarray(b.center) for b in scene.obstacles if isinstance(b, ob.Box)]
     mid = 0.5 * (boxes[0] + boxes[1])
     start_z = float(scene.rest_positions[0, 2])
     centre = np.array([mid[0], mid[1], start_z - 0.09])

@@ -117,7 +117,9 @@ def claims(d: dict[str, dict[str, Any] | None]) -> list[dict[str, str]]:
         "new controller's gamma_max below the benchmark's: partly)."
     )
     runs = [(n, d.get(n)) for n in ("stretch-rope", "stretch-cloth")]
-    good, better, ev = [], [], []
+    good: list[bool] = []
+    better: list[bool] = []
+    ev_list: list[str] = []
     for n, r in runs:
         if not r:
             continue
@@ -128,7 +130,7 @@ def claims(d: dict[str, dict[str, Any] | None]) -> list[dict[str, str]]:
             and bench["tear_step"] is not None
         )
         better.append(new["gamma_max"] < bench["gamma_max"])
-        ev.append(
+        ev_list.append(
             f"{n}: new gamma_max {_f(new['gamma_max'])} (tear step {new['tear_step']}), "
             f"benchmark {_f(bench['gamma_max'])} (tear step {bench['tear_step']})"
         )
@@ -142,7 +144,7 @@ def claims(d: dict[str, dict[str, Any] | None]) -> list[dict[str, str]]:
         "The new controller keeps gamma near gamma_s where the benchmark overstretches and tears.",
         rule,
         verdict,
-        "; ".join(ev),
+        "; ".join(ev_list),
         CAUSES["stretch"],
     )
     zig = d.get("task-rope-zig")
@@ -226,7 +228,6 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
     if not any(d.values()):
         raise ValueError(f"dir: {d_} holds no experiment results (run `dirigid experiment ...`)")
     target = Path(out) if out else d_ / "RESULTS.md"
-    rel = lambda p: str(Path(p).relative_to(target.parent)) if Path(p).is_absolute() else p  # noqa: E731
 
     def img(name: str, suffix: str = "") -> str:
         p = d_ / f"{name}{suffix}.png"

@@ -42,6 +42,49 @@ def _median_ms(fn: Any, repeats: int) -> float:
     return float(np.median(times) * 1e3)
 
 
+def _scene_row(name: str, quick: bool, arms: bool, progress: bool) -> dict[str, Any]:
+    scene = scene_for(name, quick, arms)
+    task = paper_task(scene)
+    seconds = 0.3 if quick else 1.5
+    row: dict[str, Any] = {"points": scene.num_points}
+    for kind in ("new", "benchmark"):
+        log = run_closed_loop(
+            scene,
+            paper_controller(kind, scene),
+            round(seconds / scene.dt),
+            task=task,
+            progress=progress,
+        )
+        row[kind] = controller_summary(log)
+    state = scene.object_state(scene.reset())
+    obj = scene.deformable_object()
+    twist = np.zeros((scene.num_grippers, 6))
+    twist[:, 0] = 0.05
+    params = DirectionalRigidity(4.0, 10.0, 20.0)
+    obstacles = scene.model_obstacles
+    row["model_ms_per_eval"] = _median_ms(
+        lambda: predict(params, obj, state, twist, obstacles, scene.dt), 50 if quick else 300
+    )
+    saved = scene.save_state()
+
+    def sim_once() -> None:
+        scene.load_state(saved)
+        scene.step(twist)
+
+    row["sim_ms_per_prediction"] = _median_ms(sim_once, 10 if quick else 50)
+    row["sim_over_model"] = row["sim_ms_per_prediction"] / row["model_ms_per_eval"]
+    paper1, paper2 = PAPER_TABLE_I_S[name], PAPER_TABLE_II_MS[name]
+    row["paper"] = {"table_i_s": paper1, "table_ii_ms": paper2}
+    row["ratios_to_paper"] = {
+        "new_controller": row["new"]["ms_per_call_mean"] / (paper1["new"] * 1e3),
+        "benchmark_controller": row["benchmark"]["ms_per_call_mean"] / (paper1["benchmark"] * 1e3),
+        "model_eval": row["model_ms_per_eval"] / paper2["new_model"],
+        "simulator": row["sim_ms_per_prediction"] / paper2["bullet"],
+        "evals_per_call": row["new"]["model_evals_per_call"] / paper2["evals_per_call"],
+    }
+    return row
+
+
 def run_timing(
     out_dir: str,
     quick: bool = False,
@@ -49,50 +92,14 @@ def run_timing(
     progress: bool = True,
     params: str | None = None,
 ) -> dict[str, Any]:
+    """Run ``timing``: timing.json and timing.png (``params`` is accepted for a uniform CLI;
+    the timings use the paper's parameters)."""
     out = Output(out_dir, "timing")
-    seconds = 0.3 if quick else 1.5
-    result: dict[str, Any] = {"quick": quick, "arms": arms, "scenes": {}}
-    for name in TASK_SCENES:
-        scene = scene_for(name, quick, arms)
-        task = paper_task(scene)
-        row: dict[str, Any] = {"points": scene.num_points}
-        for kind in ("new", "benchmark"):
-            log = run_closed_loop(
-                scene,
-                paper_controller(kind, scene),
-                round(seconds / scene.dt),
-                task=task,
-                progress=progress,
-            )
-            row[kind] = controller_summary(log)
-        state = scene.object_state(scene.reset())
-        obj = scene.deformable_object()
-        twist = np.zeros((scene.num_grippers, 6))
-        twist[:, 0] = 0.05
-        params_new = DirectionalRigidity(4.0, 10.0, 20.0)
-        row["model_ms_per_eval"] = _median_ms(
-            lambda: predict(params_new, obj, state, twist, scene.model_obstacles, scene.dt),
-            50 if quick else 300,
-        )
-        saved = scene.save_state()
-
-        def sim_once() -> None:
-            scene.load_state(saved)
-            scene.step(twist)
-
-        row["sim_ms_per_prediction"] = _median_ms(sim_once, 10 if quick else 50)
-        row["sim_over_model"] = row["sim_ms_per_prediction"] / row["model_ms_per_eval"]
-        paper1, paper2 = PAPER_TABLE_I_S[name], PAPER_TABLE_II_MS[name]
-        row["paper"] = {"table_i_s": paper1, "table_ii_ms": paper2}
-        row["ratios_to_paper"] = {
-            "new_controller": row["new"]["ms_per_call_mean"] / (paper1["new"] * 1e3),
-            "benchmark_controller": row["benchmark"]["ms_per_call_mean"]
-            / (paper1["benchmark"] * 1e3),
-            "model_eval": row["model_ms_per_eval"] / paper2["new_model"],
-            "simulator": row["sim_ms_per_prediction"] / paper2["bullet"],
-            "evals_per_call": row["new"]["model_evals_per_call"] / paper2["evals_per_call"],
-        }
-        result["scenes"][name] = row
+    result: dict[str, Any] = {
+        "quick": quick,
+        "arms": arms,
+        "scenes": {name: _scene_row(name, quick, arms, progress) for name in TASK_SCENES},
+    }
     pyplot = plt()
     fig, ax = pyplot.subplots(figsize=(7, 3.5))
     names = list(result["scenes"])

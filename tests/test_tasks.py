@@ -1,0 +1,200 @@
+"""Tasks: voxel graph, Dijkstra fields, correspondences, desired motion, error -- against
+straightforward independent computations; the log format; the closed loop's clipping."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse.csgraph
+from jax.test_util import check_grads
+
+from dirigid_jax import obstacles as ob
+from dirigid_jax.logs import Log, load_log, save_log
+from dirigid_jax.tasks import DIRECT, DISTANCE, FIXED, Task, TaskSpec, field_grid, trilinear
+
+BOX = ob.Box([0.0, 0.0, 0.0], [0.1, 0.1, 0.1])
+
+
+def _spec(corr=DISTANCE, cover=None, **kw):
+    cover = np.array([[0.2, 0.0, 0.0], [0.0, 0.2, 0.05]]) if cover is None else cover
+    args = dict(
+        name=f"test-{corr}",
+        cover=cover,
+        normals=np.tile([0.0, 0.0, 1.0], (len(cover), 1)),
+        correspondence=corr,
+        grid_step=0.05,
+        workspace=((-0.3, -0.3, -0.2), (0.3, 0.3, 0.2)),
+        distance_to_normal=0.01,
+        along_normal=0.02,
+        done_threshold=0.05,
+        scale_factor=10.0,
+        max_time=1.0,
+    )
+    args.update(kw)
+    return TaskSpec(**args)
+
+
+def test_graph_nodes_avoid_obstacles_and_edges_are_26_connected():
+    t = Task(_spec(), BOX)
+    g = t.graph
+    assert np.all(np.abs(g.nodes).max(axis=1) > 0.1 + 0.002 - 1e-12)  # outside the grown box
+    degrees = np.diff((g.graph + g.graph.T).tocsr().indptr)
+    assert degrees.max() == 26
+    lengths = (g.graph + g.graph.T).data
+    steps = lengths / g.step
+    for s in steps:
+        assert min(abs(s - 1), abs(s - np.sqrt(2)), abs(s - np.sqrt(3))) < 1e-9
+
+
+def test_fields_equal_an_independent_dijkstra_and_next_nodes_descend():
+    t = Task(_spec(), BOX)
+    g = t.graph
+    # Independent: shortest paths from the cover points' nodes with scipy's own predecessors.
+    dist, pred = scipy.sparse.csgraph.dijkstra(
+        g.graph, directed=False, indices=t._cover_node, return_predecessors=True
+    )
+    np.testing.assert_allclose(t.dist, dist + t._cover_link[:, None], rtol=1e-6)
+    rng = np.random.default_rng(0)
+    nodes = rng.integers(0, g.num_nodes, 200)
+    for c in range(t.spec.num_cover):
+        cover = np.full(len(nodes), c)
+        nxt = t.next_node(cover, nodes)
+        # The next node lies on a shortest path (ties between neighbours are possible, so it is
+        # not always scipy's predecessor, but it is one step of a shortest path).
+        d_now = dist[c, nodes]
+        d_next = dist[c, nxt]
+        edge = np.linalg.norm(g.nodes[nxt] - g.nodes[nodes], axis=1)
+        ok = np.isfinite(d_now)
+        np.testing.assert_allclose((d_next + edge)[ok], d_now[ok], atol=1e-9)
+        assert np.all(d_next[ok] < d_now[ok] + 1e-12)
+        # scipy's predecessor is at the same distance as ours along its own edge.
+        p = pred[c, nodes[ok]]
+        has = p >= 0
+        via = dist[c, p[has]] + np.linalg.norm(g.nodes[p[has]] - g.nodes[nodes[ok][has]], axis=1)
+        np.testing.assert_allclose(via, d_now[ok][has], atol=1e-9)
+
+
+def test_desired_motion_and_error_distance_correspondence():
+    t = Task(_spec(), BOX)
+    pts = np.array([[0.25, 0.2, 0.0], [-0.25, -0.25, 0.0], [0.0, 0.21, 0.05]])
+    motion, w = t.desired_motion(pts)
+    idx, dist = t.correspondence(pts)
+    # Independent: each cover point takes the point of least graph distance.
+    for c in range(2):
+        cells, link = t.graph.nearest(pts)
+        d = np.where(
+            np.linalg.norm(t.spec.cover[c] - pts, axis=1) <= np.sqrt(2) * 0.05,
+            np.linalg.norm(t.spec.cover[c] - pts, axis=1),
+            t.dist[c, cells] + link,
+        )
+        assert idx[c] == np.argmin(d) and dist[c] == pytest.approx(d.min())
+    cov = t.covered(pts)
+    assert cov.tolist() == [False, True]  # point 2 sits 1 cm from cover 1, within both bounds
+    assert t.error(pts) == pytest.approx(dist[0])
+    # Only point idx[0] has a desired motion: toward cover 0 (one grid step or less).
+    moving = np.flatnonzero(np.linalg.norm(motion, axis=1) > 0)
+    assert moving.tolist() == [int(idx[0])]
+    step = motion[idx[0]] * t.spec.scale_factor * t.dt
+    assert 0 < np.linalg.norm(step) <= np.sqrt(3) * 0.05 + 1e-9
+    assert np.linalg.norm(pts[idx[0]] + step - t.spec.cover[0]) < dist[0]
+    assert w[idx[0]] == pytest.approx(dist[0]) and w.sum() == pytest.approx(dist[0])
+
+
+def test_fixed_and_direct_correspondences():
+    cover = np.array([[0.2, 0.0, 0.0], [0.2, 0.1, 0.0]])
+    fixed = Task(_spec(FIXED, cover), BOX)
+    pts = np.array([[0.2, 0.1, 0.0], [0.2, 0.0, 0.0]])  # swapped: point i is far from cover i
+    idx, d = fixed.correspondence(pts)
+    assert idx.tolist() == [0, 1] and np.all(d > 0.09)
+    with pytest.raises(ValueError, match="one per cover point"):
+        fixed.correspondence(pts[:1])
+    direct = Task(_spec(DIRECT, cover), BOX)
+    idx, d = direct.correspondence(pts)
+    assert idx.tolist() == [1, 0] and np.allclose(d, 0.0)
+    motion, w = direct.desired_motion(pts + [0.0, 0.0, 0.05])  # 5 cm above: pulled down
+    np.testing.assert_allclose(motion, np.tile([0, 0, -0.05], (2, 1)) / (10.0 * 0.01), atol=1e-12)
+    assert direct.error(pts) == 0.0 and direct.done(pts)
+
+
+def test_fields_are_cached_on_disk(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIRIGID_CACHE", str(tmp_path))
+    a = Task(_spec(name="cached"), BOX)
+    files = list((tmp_path / "fields").glob("cached-*.npz"))
+    assert len(files) == 1
+    b = Task(_spec(name="cached"), BOX)
+    np.testing.assert_array_equal(a.dist, b.dist)
+
+
+def test_trilinear_field_is_exact_on_nodes_and_differentiable():
+    t = Task(_spec(), BOX)
+    grid = jnp.asarray(field_grid(t))
+    g = t.graph
+    node = g.nodes[10]
+    val = trilinear(grid, jnp.asarray(g.origin), g.step, jnp.asarray(node))
+    np.testing.assert_allclose(val, t.dist[:, 10], rtol=1e-6)
+    x = jnp.asarray(node + np.array([0.013, -0.021, 0.007]))
+    check_grads(
+        lambda y: trilinear(grid, jnp.asarray(g.origin), g.step, y).sum(),
+        (x,),
+        1,
+        modes=("rev",),
+        eps=1e-4,
+    )
+    assert bool(
+        jnp.all(jnp.isfinite(jax.grad(lambda y: trilinear(grid, g.origin, g.step, y)[0])(x)))
+    )
+
+
+def test_bad_task_specs_are_named():
+    with pytest.raises(ValueError, match="correspondence"):
+        _spec("nearest")
+    with pytest.raises(ValueError, match="workspace"):
+        _spec(workspace=((0, 0, 0), (0, 1, 1)))
+    with pytest.raises(ValueError, match="grid_step"):
+        _spec(grid_step=0.0)
+
+
+def _log(t=3, p=4, g=2):
+    rng = np.random.default_rng(0)
+    arrays = {
+        "points": rng.standard_normal((t + 1, p, 3)),
+        "gripper_pos": rng.standard_normal((t + 1, g, 3)),
+        "gripper_rot": np.tile(np.eye(3), (t + 1, g, 1, 1)),
+        "twist": rng.standard_normal((t, g, 6)),
+        "twist_cmd": rng.standard_normal((t, g, 6)),
+        "gamma": np.ones(t + 1),
+        "task_error": np.zeros(t + 1),
+        "rest_distances": np.ones((p, p)) - np.eye(p),
+        "grasp": np.eye(g, p, dtype=bool),
+        "dt": np.asarray(0.01),
+        "gamma_s": np.asarray(1.1),
+        "s_s": np.asarray(0.4),
+        "dq_max": np.asarray(0.002),
+    }
+    return Log(arrays, ob.to_description((BOX, ob.Plane([0, 0, -1], [0, 0, 1]))), {"scene": "x"})
+
+
+def test_log_round_trip_and_missing_arrays(tmp_path):
+    log = _log()
+    p = save_log(tmp_path / "run.npz", log)
+    back = load_log(p)
+    for k, v in log.arrays.items():
+        np.testing.assert_array_equal(back.arrays[k], v)
+    assert back.meta == {"scene": "x"} and back.num_steps == 3
+    rebuilt = back.obstacles()
+    assert isinstance(rebuilt[0], ob.Box) and isinstance(rebuilt[1], ob.Plane)
+    np.testing.assert_allclose(rebuilt[0].half_extents, BOX.half_extents)
+    np.testing.assert_allclose(back.velocities(), np.diff(log.points, axis=0) / 0.01)
+    broken = dict(log.arrays)
+    del broken["twist"]
+    np.savez(tmp_path / "broken.npz", **broken)
+    with pytest.raises(ValueError, match=r"missing array\(s\) \['twist'\]"):
+        load_log(tmp_path / "broken.npz")
+    with pytest.raises(ValueError, match="no log file"):
+        load_log(tmp_path / "nothing.npz")
+    bad = _log()
+    bad.arrays["gamma"] = np.ones(7)
+    with pytest.raises(ValueError, match="gamma"):
+        save_log(tmp_path / "bad.npz", bad)
