@@ -113,7 +113,7 @@ def test_fixed_and_direct_correspondences():
     direct = Task(_spec(DIRECT, cover), BOX)
     idx, d = direct.correspondence(pts)
     assert idx.tolist() == [1, 0] and np.allclose(d, 0.0)
-    motion, w = direct.desired_motion(pts + [0.0, 0.0, 0.05])  # 5 cm above: pulled down
+    motion, _ = direct.desired_motion(pts + np.array([0.0, 0.0, 0.05]))  # 5 cm above: pulled
     np.testing.assert_allclose(motion, np.tile([0, 0, -0.05], (2, 1)) / (10.0 * 0.01), atol=1e-12)
     assert direct.error(pts) == 0.0 and direct.done(pts)
 
