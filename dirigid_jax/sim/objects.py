@@ -46,13 +46,13 @@ class RopeSpec:
     drag: float = 1.0  # air drag per unit mass, 1/s
     deviation: float = 0.001  # m, amplitude of the seeded rest-shape deviation
     seed: int = 0
-    edge_solref: float = 0.004  # s, time constant of the edge (inextensibility) constraint
-    edge_solimp: float = 0.999  # impedance of the edge constraint (0.999: nearly hard)
+    edge_solref: float = 0.005  # s, time constant of the edge (inextensibility) constraint (2 dt)
+    edge_solimp: float = 0.995  # impedance of the edge constraint (0.999 made taut ropes chatter)
     # Sagitta (m) of a gentle vertical arc in the rest shape (0: straight). A rope held at both
     # ends in the air needs slack: an inextensible rope pinned at its full length apart could
     # only hang by stretching.
     sag: float = 0.0
-    physics_dt: float = 0.005  # s
+    physics_dt: float = 0.0025  # s (4 physics steps per control step)
 
     kind = "rope"
 
