@@ -1,0 +1,346 @@
+"""Batched candidate scoring: one jitted call scores N candidate gripper motions against a desired
+motion and the feasible set, without materialising their (N, P, 3) predictions.
+
+For a control step, :func:`make_problem` gathers everything that does not depend on the
+candidate motion -- per point and gripper the influence theta, the slackness term beta, the
+rotation weight w_r, the unit vectors toward c(i, g) and the lever arms; the feasible set C; and
+the points that could meet an obstacle within the step -- into a :class:`ScoringProblem`
+pytree. :func:`score` then evaluates, per candidate twist (G, 6):
+
+* the Eq. 1 objective ``e(qdot)`` of the directional-rigidity model with the Eq. 9 obstacle
+  projection (equal to :func:`~dirigid_jax.controllers.controller_objective`);
+* the violation of every constraint of C (velocity balls, collision half-spaces, stretching
+  cones while active) and whether the candidate is feasible;
+* the best feasible candidate.
+
+Candidates are processed ``chunk`` at a time (memory O(chunk * P)); on several devices
+:func:`score_sharded` splits them over a device mesh with the same code.
+
+The obstacle projection is only evaluated for the points within ``reach`` of an obstacle, where
+``reach`` bounds how far any point can move in one step under a twist inside the velocity ball
+(``radius * (1 + max lever arm) * dt``, doubled). A candidate outside the ball is infeasible;
+its objective then ignores obstacles farther than that reach.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from dirigid_jax import _checks
+from dirigid_jax._math import cast_floats, safe_norm
+from dirigid_jax._pytree import pytree_dataclass, static_field
+from dirigid_jax.constraints import ConstraintSet, build_constraints, violations
+from dirigid_jax.controllers import NewControllerSpec
+from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state
+from dirigid_jax.obstacles import as_primitives, project_velocities
+
+__all__ = [
+    "FEASIBLE_TOL",
+    "Scores",
+    "ScoringProblem",
+    "arithmetic_flops",
+    "make_problem",
+    "near_points",
+    "problem_core",
+    "score",
+    "score_sharded",
+]
+
+FEASIBLE_TOL = 1e-9  # velocity units: a candidate is feasible when every violation is below
+
+
+@pytree_dataclass
+class ScoringProblem:
+    """The candidate-independent terms of one control step (build it with :func:`make_problem`)."""
+
+    points: Float[Array, "P 3"]
+    desired: Float[Array, "P 3"]
+    weights: Float[Array, " P"]
+    dhat: Float[Array, "G P 3"]  # unit vector from p_i toward p_c(i,g); 0 where |d| <= eps
+    dvalid: Bool[Array, "G P"]
+    rho: Float[Array, "G P"]
+    trans: Float[Array, "G P"]  # theta * beta
+    rot: Float[Array, "G P"]  # theta * w_r
+    lever: Float[Array, "G P 3"]  # p_i - x_g
+    gripper_rot: Float[Array, "G 3 3"]
+    rot_map: Float[Array, "3G P 3"]  # omega (stacked, gripper frames) -> rotational velocities
+    k_g: Float[Array, ""]
+    near: Int[Array, " K"]  # points that may meet an obstacle within one step (padded with -1)
+    constraints: ConstraintSet
+    obstacles: tuple[Any, ...]
+    dt: float = static_field(default=0.01)
+
+
+@pytree_dataclass
+class Scores:
+    """Scores of N candidates: objective e (m/s), largest violation, feasibility, and the best."""
+
+    objective: Float[Array, " N"]
+    max_violation: Float[Array, " N"]
+    feasible: Bool[Array, " N"]
+    best: Int[Array, ""]  # index of the feasible candidate of least objective (-1: none)
+    best_objective: Float[Array, ""]
+
+
+def _near_points(points: np.ndarray, prims: tuple[Any, ...], reach: float) -> np.ndarray:
+    if not prims:
+        return np.zeros(0, dtype=np.int32)
+    x = jnp.asarray(points)
+    sdf = np.min(np.stack([np.asarray(jax.vmap(p.sdf)(x)) for p in prims]), axis=0)
+    idx = np.flatnonzero(sdf <= reach).astype(np.int32)
+    if idx.size == 0:
+        return idx
+    size = 1 << int(np.ceil(np.log2(idx.size)))  # bucket sizes: few compilations
+    size = min(size, points.shape[0])
+    return np.concatenate([idx, np.full(size - idx.size, -1, dtype=np.int32)])
+
+
+def make_problem(
+    spec: NewControllerSpec,
+    state: ObjectState,
+    desired: Any,
+    weights: Any = None,
+) -> ScoringProblem:
+    """Precompute the candidate-independent terms of one control step (validated).
+
+    ``spec`` is a :class:`~dirigid_jax.controllers.NewControllerSpec` (object, parameters,
+    obstacles, settings), e.g. ``NewController(...).spec``; ``desired`` (P, 3) m/s and
+    ``weights`` (P,) as for the controller.
+    """
+    if not isinstance(spec, NewControllerSpec):
+        raise ValueError(f"spec: expected a NewControllerSpec, got {type(spec).__name__}")
+    obj = spec.obj
+    check_state(obj, state)
+    num_p = obj.rest_distances.shape[0]
+    dims: dict[str, Any] = {"P": num_p, "@sources": {"P": "the object"}}
+    pd = _checks.array("desired", desired, ("P", 3), dims)
+    w = (
+        jnp.ones(num_p, pd.dtype)
+        if weights is None
+        else _checks.array("weights", weights, ("P",), dims)
+    )
+    if not isinstance(w, jax.core.Tracer) and np.any(np.asarray(w) < 0):
+        raise ValueError("weights: expected non-negative per-point weights")
+    return problem_core(spec, state, pd, w, near_points(spec, state))
+
+
+def near_points(spec: NewControllerSpec, state: ObjectState) -> Any:
+    """Indices of the points within one step's reach of an obstacle (host side; padded with -1
+    to a power of two, so few sizes compile)."""
+    prims = tuple(as_primitives(spec.obstacles))
+    if not prims:
+        return np.zeros(0, dtype=np.int32)
+    p = np.asarray(state.points, dtype=float)
+    lever = np.linalg.norm(p[None, :, :] - np.asarray(state.gripper_pos)[:, None, :], axis=-1)
+    reach = 2.0 * spec.settings.radius * (1.0 + float(lever.max())) * spec.settings.dt
+    return _near_points(p, prims, reach)
+
+
+def problem_core(
+    spec: NewControllerSpec,
+    state: ObjectState,
+    desired: Array,
+    weights: Array,
+    near: Any,
+) -> ScoringProblem:
+    """The pure part of :func:`make_problem` (jit-compatible; ``near`` from :func:`near_points`)."""
+    obj = spec.obj
+    num_p = obj.rest_distances.shape[0]
+    dtype = state.points.dtype
+    params = cast_floats(spec.params, dtype)
+    geo = cast_floats(obj.geometry, dtype)
+    p = state.points
+    d = p[geo.closest.T] - p[None, :, :]  # (G, P, 3)
+    nd = safe_norm(d)
+    valid = nd > DIRECTION_EPS
+    dhat = jnp.where(valid[..., None], d / jnp.where(valid, nd, 1.0)[..., None], 0.0)
+    rho = geo.rho.T
+    held = rho < 1e-5
+    tau = jnp.minimum(nd / jnp.where(held, 1.0, rho), 1.0)
+    tiny = jnp.finfo(dtype).tiny
+    beta = jnp.where(held, 1.0, jnp.exp(params.k_D * jnp.log(jnp.maximum(tau, tiny))))
+    w_r = jnp.exp(-params.k_r * rho)
+    theta = geo.theta.T
+    lever = p[None, :, :] - state.gripper_pos[:, None, :]
+    c = build_constraints(
+        spec.settings,
+        p,
+        state.gripper_pos,
+        obj.rest_distances,
+        spec.pairs,
+        cast_floats(spec.gripper_obstacles, dtype),
+    )
+    prims = tuple(cast_floats(as_primitives(spec.obstacles), dtype))
+    # u_i = sum_g rot_ig (R_g omega_g) x r_ig = sum_g rot_ig [-r_ig]_x R_g omega_g: linear in omega.
+    rx, ry, rz = lever[..., 0], lever[..., 1], lever[..., 2]
+    zero = jnp.zeros_like(rx)
+    skew = jnp.stack(
+        [
+            jnp.stack([zero, -rz, ry], -1),
+            jnp.stack([rz, zero, -rx], -1),
+            jnp.stack([-ry, rx, zero], -1),
+        ],
+        -2,
+    )  # (G, P, 3, 3) = [r]_x
+    blocks = -(theta * w_r)[..., None, None] * jnp.einsum("gpij,gjk->gpik", skew, state.gripper_rot)
+    rot_map = jnp.transpose(blocks, (0, 3, 1, 2)).reshape(3 * blocks.shape[0], num_p, 3)
+    return ScoringProblem(
+        points=p,
+        desired=jnp.asarray(desired).astype(dtype),
+        weights=jnp.asarray(weights).astype(dtype),
+        dhat=dhat,
+        dvalid=valid,
+        rho=rho,
+        trans=theta * beta,
+        rot=theta * w_r,
+        lever=lever,
+        gripper_rot=state.gripper_rot,
+        rot_map=rot_map,
+        k_g=jnp.asarray(params.k_g, dtype),
+        near=jnp.asarray(near, dtype=jnp.int32),
+        constraints=c,
+        obstacles=prims,
+        dt=spec.settings.dt,
+    )
+
+
+def _chunk(problem: ScoringProblem, twists: Array) -> tuple[Array, Array]:
+    """Objective and largest violation of a chunk of candidates (C, G, 6), vectorised over the
+    chunk: two small matrix products per gripper and elementwise work on (C, P) arrays."""
+    pr = problem
+    num_g = pr.rho.shape[0]
+    v = twists[:, :, :3]
+    omega = twists[:, :, 3:].reshape(twists.shape[0], 3 * num_g)
+    pdot = jnp.einsum("cj,jpk->cpk", omega, pr.rot_map)  # rotational part (C, P, 3)
+    for g in range(num_g):
+        vg = v[:, g, :]
+        nv = safe_norm(vg)
+        dots = vg @ pr.dhat[g].T  # (C, P)
+        ok = pr.dvalid[g][None, :] & (nv > DIRECTION_EPS)[:, None]
+        cos = jnp.where(ok, dots / jnp.where(nv > 0, nv, 1.0)[:, None], 1.0)
+        a = pr.trans[g][None, :] * jnp.exp(pr.k_g * pr.rho[g][None, :] * (cos - 1.0))
+        pdot = pdot + a[:, :, None] * vg[:, None, :]
+    if pr.obstacles and pr.near.shape[0]:
+        idx = jnp.maximum(pr.near, 0)
+        proj = jax.vmap(lambda pd: project_velocities(pr.points[idx], pd, pr.obstacles, pr.dt))(
+            pdot[:, idx]
+        )
+        keep = (pr.near >= 0)[None, :, None]
+        pdot = pdot.at[:, idx].set(jnp.where(keep, proj, pdot[:, idx]))
+    e2 = jnp.sum(pr.weights[None, :] * jnp.sum((pdot - pr.desired[None]) ** 2, axis=-1), axis=1)
+    viol = jax.vmap(lambda t: jnp.max(violations(t.reshape(-1), pr.constraints)))(twists)
+    return jnp.sqrt(jnp.maximum(e2, 0.0)), viol
+
+
+def _score_core(problem: ScoringProblem, candidates: Array, chunk: int) -> Scores:
+    n = candidates.shape[0]
+    chunk = max(1, min(chunk, n))
+    pad = (-n) % chunk
+    padded = jnp.concatenate(
+        [candidates, jnp.zeros((pad, *candidates.shape[1:]), candidates.dtype)]
+    )
+    blocks = padded.reshape(-1, chunk, *candidates.shape[1:])
+    obj, viol = jax.lax.map(lambda b: _chunk(problem, b), blocks)
+    obj, viol = obj.reshape(-1)[:n], viol.reshape(-1)[:n]
+    return _best(obj, viol)
+
+
+def _best(obj: Array, viol: Array) -> Scores:
+    feasible = viol <= FEASIBLE_TOL
+    masked = jnp.where(feasible, obj, jnp.inf)
+    best = jnp.argmin(masked)
+    any_ok = jnp.any(feasible)
+    return Scores(
+        objective=obj,
+        max_violation=viol,
+        feasible=feasible,
+        best=jnp.where(any_ok, best, -1).astype(jnp.int32),
+        best_objective=jnp.where(any_ok, masked[best], jnp.inf),
+    )
+
+
+_score_jit = jax.jit(_score_core, static_argnames=("chunk",))
+
+
+def _candidates(problem: ScoringProblem, candidates: Any) -> Any:
+    g = problem.rho.shape[0]
+    c = candidates
+    if not hasattr(c, "shape"):
+        c = np.asarray(c, dtype=float)
+    if c.ndim == 2 and c.shape[1] == 6 * g:
+        c = c.reshape(c.shape[0], g, 6)
+    _checks.array("candidates", c, ("N", g, 6), convert=False, values=isinstance(c, np.ndarray))
+    return jnp.asarray(c, problem.points.dtype)
+
+
+def score(problem: ScoringProblem, candidates: Any, chunk: int = 8192) -> Scores:
+    """Score N candidate twists (N, G, 6) (or (N, 6G)) in one jitted call (see the module)."""
+    if not isinstance(problem, ScoringProblem):
+        raise ValueError(f"problem: expected a ScoringProblem, got {type(problem).__name__}")
+    c = _candidates(problem, candidates)
+    ch = _checks.integer_setting("chunk", chunk, 1)
+    return _score_jit(problem, c, chunk=ch)
+
+
+def score_sharded(
+    problem: ScoringProblem, candidates: Any, mesh: Any = None, chunk: int = 8192
+) -> Scores:
+    """:func:`score` with the candidates split over the devices of ``mesh`` (a 1-D
+    ``jax.sharding.Mesh``; all local devices by default). The problem is replicated; the
+    result equals the unsharded one."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    if mesh is None:
+        mesh = Mesh(np.asarray(jax.devices()), ("candidates",))
+    c = _candidates(problem, candidates)
+    ndev = mesh.devices.size
+    n = c.shape[0]
+    pad = (-n) % ndev
+    if pad:
+        c = jnp.concatenate([c, jnp.zeros((pad, *c.shape[1:]), c.dtype)])
+    axis = mesh.axis_names[0]
+    c = jax.device_put(c, NamedSharding(mesh, PartitionSpec(axis)))
+    prob = jax.device_put(problem, NamedSharding(mesh, PartitionSpec()))
+    fn = _sharded_fn(mesh, _checks.integer_setting("chunk", chunk, 1))
+    obj, viol = fn(prob, c)
+    return _best(obj[:n], viol[:n])
+
+
+@functools.lru_cache(maxsize=16)
+def _sharded_fn(mesh: Any, chunk: int) -> Any:
+    """The jitted shard_map of one mesh and chunk size (built once, so repeated calls reuse the
+    compiled program)."""
+    from jax.sharding import PartitionSpec
+
+    axis = mesh.axis_names[0]
+
+    def local(pr: ScoringProblem, cands: Array) -> tuple[Array, Array]:
+        ch = max(1, min(chunk, cands.shape[0]))
+        pad_l = (-cands.shape[0]) % ch
+        padded = jnp.concatenate([cands, jnp.zeros((pad_l, *cands.shape[1:]), cands.dtype)])
+        blocks = padded.reshape(-1, ch, *cands.shape[1:])
+        o, v = jax.lax.map(lambda b: _chunk(pr, b), blocks)
+        return o.reshape(-1)[: cands.shape[0]], v.reshape(-1)[: cands.shape[0]]
+
+    return jax.jit(
+        jax.shard_map(
+            local,
+            mesh=mesh,
+            in_specs=(PartitionSpec(), PartitionSpec(axis)),
+            out_specs=(PartitionSpec(axis), PartitionSpec(axis)),
+        )
+    )
+
+
+def arithmetic_flops(num_points: int, num_grippers: int, num_near: int = 0) -> int:
+    """Floating-point operations to score one candidate (an estimate for roofline bounds):
+    per point and gripper ~30 for the direction cosine, alpha (one exp counted as 10) and the
+    rigid terms, ~9 per point for the objective; the obstacle projection of the near points
+    (~150 each per primitive) comes on top."""
+    return int(num_points * (30 * num_grippers + 9) + 150 * num_near)
