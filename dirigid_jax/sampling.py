@@ -74,7 +74,7 @@ def sample_feasible(key: Array, c: ConstraintSet, num: int) -> Array:
         for k in range(m):  # pairs of one gripper share it; the last pair's cone is used
             g = c.cone_gripper[k]
             v = x[:, g, :3]
-            inside = c.cone_cos * safe_norm(v) <= jnp.sum(c.cone_axis[k] * v, axis=-1)
+            inside = c.cone_cos * safe_norm(v) <= jnp.sum(c.cone_axis[k][None, :] * v, axis=-1)
             turned = safe_norm(v)[:, None] * dirs[:, k]
             v_new = jnp.where((c.cone_active & ~inside)[:, None], turned, v)
             x = x.at[:, g, :3].set(v_new)

@@ -1,0 +1,195 @@
+"""Batched scoring and the sampling controller: the batch equals the one-by-one objective and
+constraint functions, sharding changes nothing, sampled twists are feasible."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dirigid_jax as dj
+from dirigid_jax import obstacles as ob
+from dirigid_jax import scoring
+from dirigid_jax.constraints import ConstraintSettings, max_violation, violations
+from dirigid_jax.sampling import SamplingController, SamplingSettings, sample_feasible
+from dirigid_jax.scoring import make_problem, score
+from tests.helpers import cloth_case, rope_case
+
+SETTINGS = ConstraintSettings(dt=0.01, dq_max=0.002, l_c=0.023, gamma_s=1.1, s_s=0.4)
+
+
+def _rope_problem(rng, stretch=1.0, obstacles=True):
+    pts, rest, grasp, pos, rot = rope_case(rng, num_points=14)
+    pts = pts * np.array([stretch, 1.0, 1.0])
+    pos = pts[[0, -1]] + 0.001 * rng.standard_normal((2, 3))
+    obj = dj.DeformableObject.create(rest, grasp)
+    rest_pos = dj.rope_rest_positions(14, 0.02)
+    pairs = dj.stretching_pairs(rest_pos, rest, grasp)
+    obs = (
+        (ob.Plane([0, 0, pts[:, 2].min() - 0.004], [0, 0, 1]), ob.Sphere([0.13, 0.0, 0.03], 0.025))
+        if obstacles
+        else ()
+    )
+    # The grippers sit 4 mm above the table, inside l_c: they keep clear of the sphere only.
+    ctrl = dj.NewController(obj, pairs, obstacles=obs, gripper_obstacles=obs[1:], settings=SETTINGS)
+    state = dj.ObjectState.create(pts, pos, rot)
+    desired = 0.05 * rng.standard_normal(pts.shape)
+    weights = rng.uniform(0.5, 2.0, pts.shape[0])
+    return ctrl, state, desired, weights
+
+
+def _objectives(ctrl, state, desired, weights, cands):
+    """The controller's own objective (full model + full projection), candidate by candidate."""
+    f = jax.jit(jax.vmap(lambda x: dj.controller_objective(ctrl.spec, state, desired, weights, x)))
+    return f(jnp.asarray(cands))
+
+
+def _candidates(rng, g, n, scale=0.3):
+    return scale * rng.standard_normal((n, g, 6))
+
+
+@pytest.mark.parametrize("stretch", [0.9, 1.25])
+@pytest.mark.parametrize("obstacles", [True, False])
+def test_batch_scores_equal_objective_and_violations_one_by_one(stretch, obstacles):
+    rng = np.random.default_rng(int(stretch * 10) + obstacles)
+    ctrl, state, desired, weights = _rope_problem(rng, stretch, obstacles)
+    problem = make_problem(ctrl.spec, state, desired, weights)
+    cands = _candidates(rng, 2, 37, scale=0.15)
+    cands[0] = 0.0
+    s = score(problem, cands, chunk=8)  # several chunks and a padded last one
+    c = problem.constraints
+    e = _objectives(ctrl, state, desired, weights, cands)
+    np.testing.assert_allclose(s.objective, e, rtol=1e-12, atol=1e-14)
+    mv = jax.vmap(lambda x: max_violation(x.reshape(-1), c))(jnp.asarray(cands))
+    np.testing.assert_allclose(s.max_violation, mv, atol=1e-15)
+    feas = np.asarray(s.feasible)
+    assert feas[0] == (float(max_violation(jnp.zeros(12), c)) <= scoring.FEASIBLE_TOL)
+    if feas.any():
+        masked = np.where(feas, np.asarray(s.objective), np.inf)
+        assert int(s.best) == int(np.argmin(masked))
+        assert float(s.best_objective) == masked.min()
+    assert bool(c.cone_active) == (stretch > 1.1)
+
+
+def test_objective_near_obstacles_equals_full_projection_inside_the_ball():
+    """Only points within one step's reach are projected; inside the velocity ball that is exact."""
+    rng = np.random.default_rng(3)
+    ctrl, state, desired, weights = _rope_problem(rng)
+    problem = make_problem(ctrl.spec, state, desired, weights)
+    assert 0 < int(np.sum(np.asarray(problem.near) >= 0)) < state.points.shape[0]
+    c = problem.constraints
+    x = sample_feasible(jax.random.PRNGKey(0), c, 50).reshape(50, 2, 6)
+    s = score(problem, x)
+    e = _objectives(ctrl, state, desired, weights, x)
+    np.testing.assert_allclose(s.objective, e, rtol=1e-12, atol=1e-14)
+
+
+def test_cloth_problem_and_float32():
+    rng = np.random.default_rng(4)
+    pts, rest, grasp, pos, rot = cloth_case(rng)
+    obj = dj.DeformableObject.create(rest, grasp)
+    rest_pos = dj.cloth_rest_positions(6, 5, 0.3, 0.25)
+    ctrl = dj.NewController(obj, dj.stretching_pairs(rest_pos, rest, grasp), settings=SETTINGS)
+    state = dj.ObjectState.create(pts, pos, rot)
+    desired = 0.05 * rng.standard_normal(pts.shape)
+    cands = _candidates(rng, 2, 20, 0.1)
+    s64 = score(make_problem(ctrl.spec, state, desired), cands)
+    state32 = dj.ObjectState.create(*(np.asarray(a, np.float32) for a in (pts, pos, rot)))
+    p32 = make_problem(ctrl.spec, state32, desired.astype(np.float32))
+    s32 = score(p32, cands.astype(np.float32))
+    assert s32.objective.dtype == jnp.float32
+    np.testing.assert_allclose(s32.objective, s64.objective, rtol=2e-5)
+
+
+def test_sampled_twists_lie_in_balls_and_cones():
+    rng = np.random.default_rng(5)
+    ctrl, state, desired, weights = _rope_problem(rng, stretch=1.3)
+    c = make_problem(ctrl.spec, state, desired, weights).constraints
+    assert bool(c.cone_active)
+    x = sample_feasible(jax.random.PRNGKey(1), c, 400)
+    viol = jax.vmap(lambda t: violations(t, c))(x)
+    # Balls and cones (the collision half-spaces are left to the scoring).
+    num_ball, num_half = c.num_balls, c.halfspace_normal.shape[0]
+    assert c.cone_gripper.shape[0] > 0
+    np.testing.assert_array_less(np.asarray(viol[:, :num_ball]), 1e-12)
+    np.testing.assert_array_less(np.asarray(viol[:, num_ball + num_half :]), 1e-12)
+    assert np.asarray(x).std() > 0.1 * float(c.radius)  # not collapsed onto a point
+
+
+def test_sampling_controller_commands_are_feasible_and_reproducible():
+    rng = np.random.default_rng(6)
+    ctrl, state, desired, weights = _rope_problem(rng, stretch=1.2)
+    a = SamplingController(ctrl, SamplingSettings(num_samples=64, num_refine=2), seed=3)
+    b = SamplingController(ctrl, SamplingSettings(num_samples=64, num_refine=2), seed=3)
+    c = make_problem(ctrl.spec, state, desired, weights).constraints
+    x_new, _ = ctrl(state, desired, weights)
+    e_new = dj.controller_objective(ctrl.spec, state, desired, weights, x_new)
+    for _ in range(2):
+        xa, info = a(state, desired, weights)
+        xb, _ = b(state, desired, weights)
+        np.testing.assert_array_equal(xa, xb)
+        assert float(max_violation(xa.reshape(-1), c)) <= 1e-7
+        assert float(info.objective_end) <= float(info.objective_start) + 1e-12
+        # no worse than the new controller's own command
+        e_s = dj.controller_objective(ctrl.spec, state, desired, weights, xa)
+        assert float(e_s) <= float(e_new) + 1e-6
+
+
+def test_bad_input():
+    rng = np.random.default_rng(7)
+    ctrl, state, desired, weights = _rope_problem(rng)
+    with pytest.raises(ValueError, match="desired"):
+        make_problem(ctrl.spec, state, desired[:3])
+    with pytest.raises(ValueError, match="weights"):
+        make_problem(ctrl.spec, state, desired, -weights)
+    with pytest.raises(ValueError, match="spec"):
+        make_problem(ctrl, state, desired)
+    problem = make_problem(ctrl.spec, state, desired)
+    with pytest.raises(ValueError, match="candidates"):
+        score(problem, np.zeros((4, 3, 6)))
+    with pytest.raises(ValueError, match="candidates"):
+        score(problem, np.full((4, 2, 6), np.nan))
+    with pytest.raises(ValueError, match="chunk"):
+        score(problem, np.zeros((4, 2, 6)), chunk=0)
+    with pytest.raises(ValueError, match="num_refine"):
+        SamplingSettings(num_samples=4, num_refine=9)
+
+
+def test_sharded_scores_equal_unsharded_on_four_host_devices():
+    code = textwrap.dedent(
+        """
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        assert len(jax.devices()) == 4
+        from tests.test_scoring import _rope_problem, _candidates
+        from dirigid_jax.scoring import make_problem, score, score_sharded
+        rng = np.random.default_rng(11)
+        ctrl, state, desired, weights = _rope_problem(rng)
+        problem = make_problem(ctrl.spec, state, desired, weights)
+        cands = _candidates(rng, 2, 103, 0.05)
+        a, b = score(problem, cands), score_sharded(problem, cands, chunk=16)
+        np.testing.assert_allclose(a.objective, b.objective, rtol=1e-13)
+        np.testing.assert_array_equal(a.max_violation, b.max_violation)
+        assert int(a.best) == int(b.best)
+        print("ok", int(a.best))
+        """
+    )
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=os.path.dirname(os.path.dirname(__file__)),
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.startswith("ok")
