@@ -2,6 +2,7 @@
 
 dirigid experiment NAME --out DIR [--quick] [--arms] [--params FILE]
 dirigid experiment all --out DIR [--quick]
+dirigid fit LOGS... --model new|benchmark --out FILE.json [--holdout LOG...]
 dirigid report DIR [--out FILE]
 dirigid demo [--out DIR]
 dirigid list
@@ -24,6 +25,8 @@ DESCRIPTIONS = {
     "task-rope-zig": "task performance, rope matching a zig path (Fig. 9)",
     "task-cloth-two-cylinders": "task performance, cloth covering two cylinders (Fig. 8)",
     "timing": "controller and model time vs the simulator (Tables I and II)",
+    "fit-rope": "fit both models' parameters on rope logs, judge on held-out motions",
+    "fit-cloth": "fit both models' parameters on cloth logs, judge on held-out motions",
 }
 
 
@@ -49,6 +52,31 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--arms", action="store_true", help="iiwa arms instead of free grippers")
     ex.add_argument("--params", metavar="FILE", help="model parameters from `dirigid fit`")
     ex.add_argument("--no-progress", action="store_true", help="no progress bars")
+    ft = sub.add_parser(
+        "fit",
+        help="fit model parameters to logged trajectories",
+        description="Fit k_g, k_D, k_r (--model new) or k_trans, k_rot (--model benchmark) to "
+        "the point velocities of .npz logs (from `dirigid experiment`), by L-BFGS or Adam on "
+        "log-parameters. Writes FILE.json (parameters, RMS before and after on the training and "
+        "held-out logs, the loss curve) and FILE.png (the loss curve); "
+        "`dirigid experiment NAME --params FILE.json` runs with the fitted parameters.",
+    )
+    ft.add_argument("logs", nargs="+", metavar="LOGS", help=".npz logs to fit on")
+    ft.add_argument("--model", required=True, choices=("new", "benchmark"), help="which model")
+    ft.add_argument("--out", required=True, metavar="FILE", help="output .json (and .png)")
+    ft.add_argument(
+        "--holdout",
+        nargs="+",
+        default=[],
+        metavar="LOG",
+        help="logs to judge on, not fit on (may repeat names given in LOGS)",
+    )
+    ft.add_argument("--steps", type=int, default=100, help="optimiser steps (default 100)")
+    ft.add_argument(
+        "--optimizer", choices=("lbfgs", "adam"), default="lbfgs", help="default: lbfgs"
+    )
+    ft.add_argument("--init", metavar="FILE", help="start from these parameters (JSON)")
+    ft.add_argument("--no-progress", action="store_true", help="no progress bar")
     rp = sub.add_parser(
         "report",
         help="write RESULTS.md from an output folder",
@@ -98,6 +126,27 @@ def main(argv: list[str] | None = None) -> int:
                     progress=not args.no_progress,
                 )
                 print(f"{name}: done in {time.perf_counter() - t0:.0f} s -> {args.out}/{name}.json")
+            return 0
+        if args.command == "fit":
+            from dirigid_jax.experiments.fitting import fit_command
+
+            r = fit_command(
+                args.logs + [h for h in args.holdout if h not in args.logs],
+                args.holdout,
+                args.model,
+                args.out,
+                args.steps,
+                args.optimizer,
+                args.init,
+                not args.no_progress,
+            )
+            print(
+                f"{args.model}: {r['params']}; training RMS {r['train_rms_before']:.4g} -> "
+                f"{r['train_rms_after']:.4g} m/s"
+            )
+            for name, h in r["heldout"].items():
+                print(f"  held out {name}: {h['rms_before']:.4g} -> {h['rms_after']:.4g} m/s")
+            print(f"wrote {args.out}")
             return 0
         if args.command == "report":
             from dirigid_jax.experiments.report import write_report

@@ -34,6 +34,7 @@ __all__ = [
     "BenchmarkLoopController",
     "LoopController",
     "NewLoopController",
+    "OnlineLoopController",
     "paper_controller",
     "run_closed_loop",
     "run_scripted",
@@ -103,6 +104,62 @@ class BenchmarkLoopController:
             "iteration_cap": False,
             "stretching_active": int(info.stretched_edges) > 0,
         }
+
+
+class OnlineLoopController:
+    """The new controller refitting its model online (:class:`~dirigid_jax.fitting.OnlineFitter`).
+
+    Each call first stores the transition the scene just realised -- the previous state, the
+    realised twist, the observed point velocities -- then, every ``every`` steps, runs a few
+    warm-started Adam steps on the window of the latest ``window`` transitions and hands the new
+    parameters to the controller (a pytree change: no recompilation). The refit counts toward
+    the call's wall time. ``history`` records ``(step, parameters)`` after every refit.
+    """
+
+    def __init__(
+        self,
+        inner: NewLoopController,
+        dt: float,
+        window: int = 50,
+        every: int = 10,
+        steps: int = 5,
+        learning_rate: float = 0.05,
+        name: str = "new_online",
+    ) -> None:
+        from dirigid_jax.fitting import OnlineFitter
+
+        ctrl = inner.controller
+        self.inner = inner
+        self.name = name
+        self.dt = float(dt)
+        self.fitter = OnlineFitter(
+            ctrl.spec.params,
+            ctrl.obj,
+            ctrl.spec.obstacles,
+            dt,
+            window,
+            every,
+            steps,
+            learning_rate,
+        )
+        self._prev: ObjectState | None = None
+        self._step = 0
+        self.history: list[tuple[int, dict[str, float]]] = []
+
+    def __call__(
+        self, state: ObjectState, desired: np.ndarray, weights: np.ndarray, obs: Observation
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        from dirigid_jax.fitting import params_dict
+
+        if self._prev is not None:
+            vel = (np.asarray(state.points) - np.asarray(self._prev.points)) / self.dt
+            new = self.fitter.add(self._prev, obs.twist, vel)
+            if new is not None:
+                self.inner.controller = self.inner.controller.replace(params=new)
+                self.history.append((self._step, params_dict(new)))
+        self._prev = state
+        self._step += 1
+        return self.inner(state, desired, weights, obs)
 
 
 def paper_controller(

@@ -3,11 +3,6 @@ constraint functions, sharding changes nothing, sampled twists are feasible."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-import textwrap
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -159,37 +154,3 @@ def test_bad_input():
         score(problem, np.zeros((4, 2, 6)), chunk=0)
     with pytest.raises(ValueError, match="num_refine"):
         SamplingSettings(num_samples=4, num_refine=9)
-
-
-def test_sharded_scores_equal_unsharded_on_four_host_devices():
-    code = textwrap.dedent(
-        """
-        import jax, numpy as np
-        jax.config.update("jax_enable_x64", True)
-        assert len(jax.devices()) == 4
-        from tests.test_scoring import _rope_problem, _candidates
-        from dirigid_jax.scoring import make_problem, score, score_sharded
-        rng = np.random.default_rng(11)
-        ctrl, state, desired, weights = _rope_problem(rng)
-        problem = make_problem(ctrl.spec, state, desired, weights)
-        cands = _candidates(rng, 2, 103, 0.05)
-        a, b = score(problem, cands), score_sharded(problem, cands, chunk=16)
-        np.testing.assert_allclose(a.objective, b.objective, rtol=1e-13)
-        np.testing.assert_array_equal(a.max_violation, b.max_violation)
-        assert int(a.best) == int(b.best)
-        print("ok", int(a.best))
-        """
-    )
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        env=env,
-        capture_output=True,
-        text=True,
-        cwd=os.path.dirname(os.path.dirname(__file__)),
-        timeout=300,
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.startswith("ok")

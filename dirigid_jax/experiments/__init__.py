@@ -5,6 +5,8 @@
 * :mod:`~dirigid_jax.experiments.closed_loop` -- stretching avoidance (Fig. 7): ``stretch-rope``,
   ``stretch-cloth``; task performance (Fig. 8/9): ``task-rope-zig``,
   ``task-cloth-two-cylinders``;
+* :mod:`~dirigid_jax.experiments.fitting` -- parameter fitting on MuJoCo logs: ``fit-rope``,
+  ``fit-cloth``;
 * :mod:`~dirigid_jax.experiments.timing` -- computation time (Tables I/II): ``timing``;
 * :mod:`~dirigid_jax.experiments.report` -- ``RESULTS.md`` from an output folder.
 
@@ -25,6 +27,8 @@ EXPERIMENTS = (
     "task-rope-zig",
     "task-cloth-two-cylinders",
     "timing",
+    "fit-rope",
+    "fit-cloth",
 )
 
 
@@ -52,6 +56,10 @@ def run_experiment(
         from dirigid_jax.experiments.closed_loop import run_task
 
         return run_task(name, out_dir, **kw)
+    if name.startswith("fit-"):
+        from dirigid_jax.experiments.fitting import run_fitting
+
+        return run_fitting(name.split("-", 1)[1], out_dir, **kw)
     from dirigid_jax.experiments.timing import run_timing
 
     return run_timing(out_dir, **kw)
