@@ -27,6 +27,7 @@ DESCRIPTIONS = {
     "timing": "controller and model time vs the simulator (Tables I and II)",
     "fit-rope": "fit both models' parameters on rope logs, judge on held-out motions",
     "fit-cloth": "fit both models' parameters on cloth logs, judge on held-out motions",
+    "online-fitting": "the new controller refitting its model online vs fixed parameters",
 }
 
 

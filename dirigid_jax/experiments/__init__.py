@@ -7,6 +7,8 @@
   ``task-cloth-two-cylinders``;
 * :mod:`~dirigid_jax.experiments.fitting` -- parameter fitting on MuJoCo logs: ``fit-rope``,
   ``fit-cloth``;
+* :mod:`~dirigid_jax.experiments.online` -- online refits in the loop against fixed
+  parameters: ``online-fitting``;
 * :mod:`~dirigid_jax.experiments.timing` -- computation time (Tables I/II): ``timing``;
 * :mod:`~dirigid_jax.experiments.report` -- ``RESULTS.md`` from an output folder.
 
@@ -29,6 +31,7 @@ EXPERIMENTS = (
     "timing",
     "fit-rope",
     "fit-cloth",
+    "online-fitting",
 )
 
 
@@ -60,6 +63,10 @@ def run_experiment(
         from dirigid_jax.experiments.fitting import run_fitting
 
         return run_fitting(name.split("-", 1)[1], out_dir, **kw)
+    if name == "online-fitting":
+        from dirigid_jax.experiments.online import run_online
+
+        return run_online(out_dir, **kw)
     from dirigid_jax.experiments.timing import run_timing
 
     return run_timing(out_dir, **kw)

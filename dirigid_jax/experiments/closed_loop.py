@@ -36,10 +36,13 @@ QUICK_SECONDS = 0.6
 
 
 def controller_summary(log: Log) -> dict[str, Any]:
-    """Per-call controller figures from a closed-loop log (for the timing experiment)."""
-    wall = np.asarray(log.wall_ms, dtype=float)
+    """Per-call controller figures from a closed-loop log (for the timing experiment). The first
+    call includes compilation: it is reported apart and left out of the statistics."""
+    wall_all = np.asarray(log.wall_ms, dtype=float)
+    wall = wall_all[1:] if wall_all.size > 1 else wall_all
     evals = np.asarray(log.model_evals, dtype=float)
     return {
+        "first_call_ms": float(wall_all[0]) if wall_all.size else None,
         "ms_per_call_median": float(np.median(wall)),
         "ms_per_call_mean": float(np.mean(wall)),
         "ms_per_call_p90": float(np.percentile(wall, 90)),

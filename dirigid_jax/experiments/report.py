@@ -210,6 +210,62 @@ def claims(d: dict[str, dict[str, Any] | None]) -> list[dict[str, str]]:
     return out
 
 
+def _beyond(d: dict[str, dict[str, Any] | None], img: Any) -> list[str]:
+    """The sections on what the paper left open: fitted parameters, online refits."""
+    L: list[str] = []
+    fits = [(n, d.get(n)) for n in ("fit-rope", "fit-cloth") if d.get(n)]
+    if fits:
+        L += [
+            "## Beyond the paper: fitted parameters",
+            "",
+            "Both models fitted (L-BFGS on log-parameters) to the point velocities of scripted "
+            "MuJoCo runs on the accuracy scenes, trained on some motion profiles and judged on "
+            "others never fitted on. RMS of predicted minus observed velocity over the free "
+            "points (m/s), paper parameters -> fitted.",
+            "",
+            "| experiment | model | fitted parameters | training RMS | held-out RMS |",
+            "|---|---|---|---|---|",
+        ]
+        for n, r in fits:
+            assert r is not None
+            for kind in ("new", "benchmark"):
+                x = r[kind]
+                params = ", ".join(f"{k} = {v:.3g}" for k, v in x["params"].items())
+                held = "; ".join(
+                    f"{h}: {_f(v['rms_before'], 4)} -> {_f(v['rms_after'], 4)}"
+                    for h, v in x["heldout"].items()
+                )
+                L.append(
+                    f"| {n} (train: {', '.join(x['train'])}) | {kind} | {params} | "
+                    f"{_f(x['train_rms_before'], 4)} -> {_f(x['train_rms_after'], 4)} | {held} |"
+                )
+        L += [""] + [img(n) for n, _ in fits] + [""]
+    on = d.get("online-fitting")
+    if on:
+        L += [
+            "## Beyond the paper: online fitting in the loop",
+            "",
+            f"The new controller with fixed paper parameters against the same controller "
+            f"refitting them every {on['every']} steps ({on['adam_steps']} Adam steps on the "
+            f"last {on['window']} transitions), same start, same duration.",
+            "",
+            "| scene | variant | final task error (m) | min error | gamma max | ms / call (median, "
+            "p90) | parameters at the end |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for n, row in on["scenes"].items():
+            for v in ("fixed", "online"):
+                x = row[v]
+                params = ", ".join(f"{k} = {p:.3g}" for k, p in x["params_end"].items())
+                L.append(
+                    f"| {n} | {v} | {_f(x['final_error'])} | {_f(x['min_error'])} | "
+                    f"{_f(x['gamma_max'])} | {_f(x['controller']['ms_per_call_median'], 2)}, "
+                    f"{_f(x['controller']['ms_per_call_p90'], 2)} | {params} |"
+                )
+        L += ["", img("online-fitting"), ""]
+    return L
+
+
 def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
     """Write ``RESULTS.md`` (default: into ``dir_``) from the experiments' JSON files."""
     d_ = Path(dir_)
@@ -223,6 +279,9 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
         "task-rope-zig",
         "task-cloth-two-cylinders",
         "timing",
+        "fit-rope",
+        "fit-cloth",
+        "online-fitting",
     )
     d = {n: _load(d_, n) for n in names}
     if not any(d.values()):
@@ -349,5 +408,6 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
                 f"{_f(r['sim_over_model'], 0)}x |"
             )
         L += ["", img("timing"), ""]
+    L += _beyond(d, img)
     target.write_text("\n".join(L) + "\n")
     return target
