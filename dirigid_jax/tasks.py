@@ -355,16 +355,35 @@ class Task:
         return motion / (s.scale_factor * self.dt), weights
 
 
-def field_grid(task: Task, fill: float | None = None) -> np.ndarray:
-    """The Dijkstra distances on the full voxel grid, (C, nx, ny, nz) float32; nodes inside
-    obstacles get ``fill`` (default: the largest finite distance plus the grid's diagonal)."""
+def field_grid(task: Task, fill: float | str | None = None) -> np.ndarray:
+    """The Dijkstra distances on the full voxel grid, (C, nx, ny, nz) float32.
+
+    Grid nodes that are not free (inside or too near an obstacle, or unreachable) get ``fill``:
+    a number, ``None`` (the largest finite distance plus the grid's diagonal: a wall), or
+    ``"extend"`` (the distance of the nearest free node plus the straight-line gap to it: a
+    continuous extension, so that interpolation near an obstacle does not climb a wall --
+    what planners that interpolate the field want).
+    """
     g = task.graph
     dist = task.dist
     finite = dist[np.isfinite(dist)]
-    if fill is None:
-        fill = float(finite.max() if finite.size else 0.0) + float(np.linalg.norm(g.shape) * g.step)
-    out = np.full((dist.shape[0], int(np.prod(g.shape))), fill, dtype=np.float32)
-    out[:, g.free] = np.where(np.isfinite(dist), dist, fill)
+    wall = float(finite.max() if finite.size else 0.0) + float(np.linalg.norm(g.shape) * g.step)
+    clean = np.where(np.isfinite(dist), dist, wall)
+    if isinstance(fill, str):
+        if fill != "extend":
+            raise ValueError(f"fill: expected a number, None or 'extend', got {fill!r}")
+        axes = [g.origin[k] + g.step * np.arange(g.shape[k]) for k in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        out = np.empty((dist.shape[0], grid.shape[0]), dtype=np.float32)
+        out[:, g.free] = clean
+        blocked = np.flatnonzero(~g.free)
+        if blocked.size:
+            node, gap = g.nearest(grid[blocked])
+            out[:, blocked] = clean[:, node] + gap[None, :]
+        return out.reshape(dist.shape[0], *g.shape)
+    value = wall if fill is None else float(fill)
+    out = np.full((dist.shape[0], int(np.prod(g.shape))), value, dtype=np.float32)
+    out[:, g.free] = np.where(np.isfinite(dist), dist, value)
     return out.reshape(dist.shape[0], *g.shape)
 
 

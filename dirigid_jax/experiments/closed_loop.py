@@ -7,6 +7,13 @@
 * ``task-rope-zig`` (rope-matching-zig-path) and ``task-cloth-two-cylinders``: task error against
   time, final error, done or not, start and end images and an MP4 per controller.
 
+The task experiments also run two controllers beyond the paper: ``horizon``
+(:class:`~dirigid_jax.horizon.HorizonController`, receding-horizon gradient planning through the
+model) and ``sampling-sim`` (predictive sampling with MuJoCo rollouts,
+:class:`~dirigid_jax.sim.predictive.SimSamplingController`), whose wall-clock budget per call is
+the horizon controller's median ms per call measured in the same run. Horizon settings: the
+:class:`~dirigid_jax.horizon.HorizonSettings` defaults (recorded in the JSON).
+
 Durations: the authors' time limits for the task experiments (5.5 s and 3.5 s); 10 s for the rope
 and 20 s (its time limit) for the cloth stretching runs. ``quick`` shortens every run.
 """
@@ -22,7 +29,10 @@ from dirigid_jax.experiments.paper_tasks import paper_task
 from dirigid_jax.logs import Log
 from dirigid_jax.loop import paper_controller, run_closed_loop
 
-__all__ = ["controller_summary", "run_stretch", "run_task"]
+__all__ = ["TASK_CONTROLLERS", "controller_summary", "run_stretch", "run_task"]
+
+TASK_CONTROLLERS = ("new", "benchmark", "horizon", "sampling-sim")
+COLOURS = {"new": "b", "benchmark": "r", "horizon": "g", "sampling-sim": "m"}
 
 STRETCH = {
     "stretch-rope": ("rope-wrapping-cylinder", 10.0, (None,)),
@@ -118,6 +128,27 @@ def run_stretch(
     return result
 
 
+def _settings_dict(settings: Any) -> dict[str, Any]:
+    import dataclasses
+
+    return {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)}
+
+
+def _task_controller(kind: str, scene: Any, task: Any, params: str | None, budget_ms: float) -> Any:
+    """One of :data:`TASK_CONTROLLERS` for the scene (fitted parameters from ``params``)."""
+    if kind in ("new", "benchmark"):
+        return paper_controller(kind, scene, params=load_params(params, kind))
+    base = paper_controller("new", scene, params=load_params(params, "new"))
+    if kind == "horizon":
+        from dirigid_jax.horizon import HorizonController, HorizonSettings
+
+        return HorizonController(base.controller, task, HorizonSettings())  # type: ignore[attr-defined]
+    from dirigid_jax.sim.predictive import SimSamplingController, SimSamplingSettings
+
+    radius = base.controller.spec.settings.radius  # type: ignore[attr-defined]
+    return SimSamplingController(scene, task, SimSamplingSettings(budget_ms=budget_ms), radius)
+
+
 def run_task(
     name: str,
     out_dir: str,
@@ -139,13 +170,18 @@ def run_task(
         "quick": quick,
         "seconds": steps * scene.dt,
         "done_threshold": task.spec.done_threshold,
+        "gamma_s": scene.gamma_s,
     }
-    for kind in ("new", "benchmark"):
-        ctrl = paper_controller(kind, scene, params=load_params(params, kind))
+    budget_ms = 100.0
+    for kind in TASK_CONTROLLERS:
+        ctrl = _task_controller(kind, scene, task, params, budget_ms)
         grab = FrameGrabber(scene, every=5) if video else None
         log = run_closed_loop(scene, ctrl, steps, task=task, on_step=grab, progress=progress)
         out.log(log, f"-{kind}")
         err = np.asarray(log.task_error)
+        summary = controller_summary(log)
+        if kind == "horizon":
+            budget_ms = summary["ms_per_call_median"]
         result[kind] = {
             "done": bool(log.meta.get("done_step") is not None),
             "done_step": log.meta.get("done_step"),
@@ -154,19 +190,31 @@ def run_task(
             "min_error": float(err.min()),
             "gamma_max": float(np.max(log.gamma)),
             "series": series(err, log.dt),
-            "controller": controller_summary(log),
+            "gamma_series": series(log.gamma, log.dt),
+            "controller": summary,
             "files": grab.save(out, f"-{kind}") if grab is not None else {},
         }
+        if kind == "sampling-sim":
+            result[kind]["budget_ms"] = budget_ms
+            result[kind]["rollouts_per_call"] = float(np.mean(np.asarray(log.iterations)[1:]))
+        if kind == "horizon":
+            result[kind]["settings"] = _settings_dict(ctrl.settings)
     pyplot = plt()
-    fig, ax = pyplot.subplots(figsize=(7, 3.5))
-    for kind, c in (("benchmark", "r"), ("new", "b")):
+    fig, (ax, ax2) = pyplot.subplots(1, 2, figsize=(12, 3.5))
+    for kind in TASK_CONTROLLERS:
         s = result[kind]["series"]
-        ax.plot(s["t"], s["v"], color=c, lw=1, label=kind)
+        ax.plot(s["t"], s["v"], color=COLOURS[kind], lw=1, label=kind)
+        g = result[kind]["gamma_series"]
+        ax2.plot(g["t"], g["v"], color=COLOURS[kind], lw=1, label=kind)
     ax.axhline(task.spec.done_threshold, color="0.5", ls="--", lw=0.8, label="done threshold")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("task error (m)")
     ax.set_title(f"{name} ({scene.name})")
-    ax.legend()
+    ax.legend(fontsize=8)
+    ax2.axhline(scene.gamma_s, color="0.5", ls="--", lw=0.8, label="gamma_s")
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("stretch ratio gamma")
+    ax2.legend(fontsize=8)
     out.figure(fig, "")
     out.json(result)
     return result

@@ -189,6 +189,51 @@ def claims(d: dict[str, dict[str, Any] | None]) -> list[dict[str, str]]:
             MISSING,
             "",
         )
+    for n, label in (("task-cloth-two-cylinders", "cloth"), ("task-rope-zig", "rope")):
+        r = d.get(n)
+        if not r or "horizon" not in r:
+            continue
+        hz, new, bench = r["horizon"], r["new"], r["benchmark"]
+        best = min(new["final_error"], bench["final_error"])
+        sim = r.get("sampling-sim")
+        if label == "cloth":
+            claim = (
+                "Beyond the paper: the horizon controller escapes the two-cylinder local minimum "
+                "(done, or half the better paper controller's final error, gamma <= gamma_s + 0.02)."
+            )
+            ok = hz["done"] or hz["final_error"] <= 0.5 * best
+            ok = ok and hz["gamma_max"] <= r.get("gamma_s", 1.25) + 0.02
+            part = hz["final_error"] < best
+        else:
+            claim = "Beyond the paper: the horizon controller finishes the zig path."
+            ok = hz["done"]
+            part = hz["final_error"] < best
+        ev = (
+            f"final error horizon {_f(hz['final_error'])}, new {_f(new['final_error'])}, "
+            f"benchmark {_f(bench['final_error'])}"
+            + (f", sampling-sim {_f(sim['final_error'])}" if sim else "")
+            + f"; horizon gamma max {_f(hz['gamma_max'])}, "
+            f"{_f(hz['controller']['ms_per_call_median'], 1)} ms per call"
+        )
+        add(
+            f"horizon_{label}",
+            claim,
+            "as stated (partly: below the better paper controller's final error).",
+            HOLDS if ok else (PARTLY if part else FAILS),
+            ev,
+            CAUSES.get(f"horizon_{label}", ""),
+        )
+        if sim:
+            add(
+                f"horizon_vs_sim_{label}",
+                f"Beyond the paper: at equal compute per call the horizon controller ends lower "
+                f"than sampling with the simulator ({label}).",
+                "horizon final error < sampling-sim final error.",
+                HOLDS if hz["final_error"] < sim["final_error"] else FAILS,
+                f"horizon {_f(hz['final_error'])} vs sampling-sim {_f(sim['final_error'])} "
+                f"({_f(sim.get('rollouts_per_call'), 1)} rollouts per call in "
+                f"{_f(sim['controller']['ms_per_call_median'], 1)} ms)",
+            )
     tim = d.get("timing")
     if tim:
         ratios = {n: r["sim_over_model"] for n, r in tim["scenes"].items()}
@@ -365,6 +410,11 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
     L += [
         "## Task performance (Fig. 8 and 9)",
         "",
+        "The paper's two controllers, and beyond the paper: `horizon` (receding-horizon gradient "
+        "planning through the model) and `sampling-sim` (predictive sampling with MuJoCo "
+        "rollouts at the horizon controller's median time per call; its evals are simulated "
+        "control steps).",
+        "",
         "| task | controller | initial error (m) | final error | min error | done | gamma max | "
         "ms / call | evals / call |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -373,7 +423,9 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
         r = d.get(n)
         if not r:
             continue
-        for key in ("new", "benchmark"):
+        for key in ("new", "benchmark", "horizon", "sampling-sim"):
+            if key not in r:
+                continue
             x = r[key]
             L.append(
                 f"| {n} | {key} | {_f(x['initial_error'])} | {_f(x['final_error'])} | "
@@ -382,7 +434,7 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
                 f"{_f(x['controller']['model_evals_per_call'], 1)} |"
             )
         L += ["", img(n)]
-        for key in ("new", "benchmark"):
+        for key in ("new", "benchmark", "horizon", "sampling-sim"):
             for which in ("start", "end"):
                 p = d_ / f"{n}-{key}-{which}.png"
                 if p.exists():
@@ -394,8 +446,9 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
             "## Computation time (Tables I and II)",
             "",
             "| scene | new ctrl ms/call (paper) | benchmark ms/call (paper) | evals/call (paper) | "
-            "model ms/eval (paper) | MuJoCo ms/prediction (paper's Bullet) | MuJoCo / model |",
-            "|---|---|---|---|---|---|---|",
+            "model ms/eval (paper) | MuJoCo ms/prediction (paper's Bullet) | MuJoCo / model | "
+            "horizon ms/replan |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for n, r in tim["scenes"].items():
             p1, p2 = r["paper"]["table_i_s"], r["paper"]["table_ii_ms"]
@@ -405,7 +458,8 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
                 f"{_f(r['new']['model_evals_per_call'], 1)} ({_f(p2['evals_per_call'], 1)}) | "
                 f"{_f(r['model_ms_per_eval'], 3)} ({_f(p2['new_model'], 3)}) | "
                 f"{_f(r['sim_ms_per_prediction'], 2)} ({_f(p2['bullet'], 2)}) | "
-                f"{_f(r['sim_over_model'], 0)}x |"
+                f"{_f(r['sim_over_model'], 0)}x | "
+                f"{_f(r.get('horizon', {}).get('ms_per_call_median'), 1)} |"
             )
         L += ["", img("timing"), ""]
     L += _beyond(d, img)

@@ -6,6 +6,8 @@
   blocked on its result) against the simulator's ms per prediction (one 0.01 s control step of
   MuJoCo from a saved state -- the truth's answer to "where do the points go").
 * The paper's Table I and II figures alongside, with our ratios to them.
+* Beyond the paper: the horizon controller's ms per replanning call (it replans at every
+  executed control step) in the same scenes.
 """
 
 from __future__ import annotations
@@ -56,6 +58,21 @@ def _scene_row(name: str, quick: bool, arms: bool, progress: bool) -> dict[str, 
             progress=progress,
         )
         row[kind] = controller_summary(log)
+    # The horizon controller: ms per replanning call (= per executed control step: it
+    # replans every step), in the same closed loop.
+    from dirigid_jax.horizon import HorizonController, HorizonSettings
+
+    base = paper_controller("new", scene)
+    hz = HorizonController(base.controller, task, HorizonSettings())  # type: ignore[attr-defined]
+    log = run_closed_loop(scene, hz, round(seconds / scene.dt), task=task, progress=progress)
+    row["horizon"] = controller_summary(log)
+    row["horizon"]["settings"] = {
+        "horizon": hz.settings.horizon,
+        "substeps": hz.settings.substeps,
+        "iterations": hz.settings.iterations,
+        "num_samples": hz.settings.num_samples,
+        "precision": hz.settings.precision,
+    }
     state = scene.object_state(scene.reset())
     obj = scene.deformable_object()
     twist = np.zeros((scene.num_grippers, 6))

@@ -1,0 +1,643 @@
+"""Receding-horizon control by differentiable rollouts of the directional-rigidity model.
+
+Both controllers of the paper are greedy: one step of the model, one step of motion. Here the
+model is rolled forward over ``H`` plan steps and the whole twist sequence is optimised by
+gradient through the rollout; the first step is executed and the plan is re-optimised at the
+next control step, warm-started from the previous plan shifted by one step.
+
+**Rollout** (:func:`rollout`). Plan step ``t`` lasts ``h = substeps * dt``. From the state
+``(P_t, x_t, R_t)`` and the raw twist ``u_t``:
+
+1. ``q_t = feasible_twist(u_t)``: each gripper's twist mapped into its velocity ball intersected
+   with its collision half-space at the *predicted* gripper position (Eq. 1 bound and Eq. 10,
+   the exact Euclidean projection onto ball-and-half-space, in closed form);
+2. free points ``P_{t+1} = P_t + phi(q_t, P_t, O) h`` (Eq. 5 with the Eq. 9 projection);
+3. grippers on SE(3): ``x_{t+1} = x_t + v h`` (world frame), ``R_{t+1} = R_t exp([omega] h)``
+   (gripper frame); held points move rigidly with their gripper.
+
+**Cost** (:func:`plan_cost`), for the predicted points of steps 1..H with weights rising
+linearly to the last step: the task cost (:class:`TaskCost`: per cover point a soft minimum, over
+a few candidate object points, of the free-space Dijkstra distance interpolated trilinearly from
+the voxel field -- or the Euclidean distance for the direct task -- averaged over cover points,
+in metres); a smooth stretching penalty ``w_s * relu(gamma_soft - gamma_s)^2`` per step
+(log-sum-exp stretch ratio over the pairs most stretched at the start of the call, or over all
+pairs); a motion-effort term ``w_e * |q|^2``.
+
+**Constraints**. The velocity balls and the collision half-spaces hold at every plan step by
+construction (step 1). The stretching cones (Eq. 12-13) are not imposed along the plan -- the
+penalty stands in for them -- but the executed first step is projected onto the full feasible
+set C of the current state (balls, collision, cones while active), exactly as the new
+controller's command, so every executed command lies in C.
+
+**Optimiser** (:func:`plan`): the best of a few seed plans (zero, the shifted previous plan,
+constant twists sampled in C) by rollout cost, then ``iterations`` Adam steps on the raw twists
+with ``jax.value_and_grad`` through the rollout; all of it in one jit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from dirigid_jax import _checks
+from dirigid_jax._math import cast_floats, safe_norm
+from dirigid_jax._pytree import pytree_dataclass, static_field
+from dirigid_jax.constraints import build_constraints, max_violation
+from dirigid_jax.controllers import NewController, NewControllerSpec
+from dirigid_jax.geometry import soft_stretch_ratio_core
+from dirigid_jax.models import ObjectState, check_state, predict_velocities
+from dirigid_jax.obstacles import as_primitives, distance_and_normal
+from dirigid_jax.projection import LOOP_PROJECTOR, project_in_jit
+from dirigid_jax.results import Status
+from dirigid_jax.sampling import sample_feasible
+
+__all__ = [
+    "HorizonController",
+    "HorizonInfo",
+    "HorizonSettings",
+    "Rollout",
+    "TaskCost",
+    "feasible_twist",
+    "field_values",
+    "make_task_cost",
+    "plan",
+    "plan_cost",
+    "rollout",
+    "so3_exp",
+    "task_cost",
+    "tracking_cost",
+    "watched_pairs",
+]
+
+
+@pytree_dataclass
+class HorizonSettings:
+    """Static settings of the horizon controller.
+
+    Attributes:
+        horizon: plan steps H >= 1. substeps: control steps per plan step (>= 1).
+        iterations: Adam steps per replanning call (>= 0). learning_rate: Adam step (m/s).
+        num_samples: sampled constant-twist seed plans (>= 0).
+        stretch_weight: weight of ``relu(gamma_soft - gamma_s)^2`` per step (m).
+        effort_weight: weight of ``|q|^2`` per step (m s^2 / m^2).
+        temperature: soft-minimum temperature of the task cost (m).
+        stretch_temperature: temperature of the soft stretch ratio (ratio units).
+        candidates: candidate object points per cover point in the task cost.
+        stretch_pairs: the pairs the stretching penalty watches along the plan: the
+            ``stretch_pairs`` pairs of the largest ratio at the start of the call (0: all
+            pairs, O(P^2) per plan step).
+        precision: ``"float32"`` (default: a plan needs no more, and it is 2-3x faster on the
+            CPU) or ``"float64"``: the dtype :class:`HorizonController` plans in.
+    """
+
+    horizon: int = static_field(default=10)
+    substeps: int = static_field(default=5)
+    iterations: int = static_field(default=10)
+    learning_rate: float = static_field(default=0.03)
+    num_samples: int = static_field(default=8)
+    stretch_weight: float = static_field(default=50.0)
+    effort_weight: float = static_field(default=1e-3)
+    temperature: float = static_field(default=0.01)
+    stretch_temperature: float = static_field(default=0.005)
+    candidates: int = static_field(default=4)
+    stretch_pairs: int = static_field(default=256)
+    precision: str = static_field(default="float32")
+
+    def __post_init__(self) -> None:
+        if self.precision not in ("float32", "float64"):
+            raise ValueError(f"precision: expected 'float32' or 'float64', got {self.precision!r}")
+        for name, lo in (
+            ("stretch_pairs", 0),
+            ("horizon", 1),
+            ("substeps", 1),
+            ("iterations", 0),
+            ("num_samples", 0),
+            ("candidates", 1),
+        ):
+            object.__setattr__(self, name, _checks.integer_setting(name, getattr(self, name), lo))
+        for name, strict in (
+            ("learning_rate", True),
+            ("stretch_weight", False),
+            ("effort_weight", False),
+            ("temperature", True),
+            ("stretch_temperature", True),
+        ):
+            v = _checks.setting(name, getattr(self, name), 0.0, strict=strict)
+            object.__setattr__(self, name, v)
+
+
+# ----------------------------------------------------------------------------------------------
+# Task cost
+# ----------------------------------------------------------------------------------------------
+
+
+FIELD, DIRECT_MODE, TRACKING = "field", "direct", "tracking"
+
+
+@pytree_dataclass
+class TaskCost:
+    """A differentiable task cost of predicted points (:func:`make_task_cost`,
+    :func:`tracking_cost`). Three modes:
+
+    * ``"field"``: ``candidates`` (C, K) are the object points each cover point may be matched
+      to; their distance is the cover point's Dijkstra field (``grid`` (C, nx, ny, nz),
+      interpolated trilinearly; blended into the straight-line distance to the cover point
+      ``targets`` within two grid steps of it); the cost is the mean over cover points of the
+      soft minimum over candidates (m);
+    * ``"direct"``: the same with the Euclidean distance to the cover points ``targets``;
+    * ``"tracking"``: ``sum_i w_i |p_i(t) - (anchor_i + desired_i t)|^2`` (m^2), the paper's
+      desired velocities held over the horizon -- with H = 1 this is ``dt^2`` times the square
+      of Eq. 1's objective.
+    """
+
+    grid: Float[Array, "C nx ny nz"]
+    origin: Float[Array, " 3"]
+    targets: Float[Array, "C 3"]
+    candidates: Int[Array, "C K"]
+    desired: Float[Array, "P 3"]
+    weights: Float[Array, " P"]
+    anchor: Float[Array, "P 3"]
+    step: float = static_field(default=0.05)
+    temperature: float = static_field(default=0.01)
+    mode: str = static_field(default=FIELD)
+
+
+def field_values(
+    grid: Float[Array, "C nx ny nz"],
+    origin: Float[Array, " 3"],
+    step: float,
+    cover: Int[Array, " M"],
+    x: Float[Array, "M 3"],
+) -> Float[Array, " M"]:
+    """Trilinear interpolation of field ``cover[m]`` at ``x[m]`` for each m (differentiable in
+    ``x``; outside the grid the nearest face's value), in the dtype of ``x``. Agrees with
+    :func:`dirigid_jax.tasks.trilinear` entry by entry."""
+    shape = jnp.asarray(grid.shape[1:])
+    u = (x - origin[None, :]) / step
+    u = jnp.clip(u, 0.0, (shape - 1).astype(u.dtype)[None, :] - 1e-6)
+    i0 = jnp.floor(u).astype(jnp.int32)
+    f = u - i0
+    out = jnp.zeros(x.shape[0], dtype=x.dtype)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = (
+                    (f[:, 0] if dx else 1 - f[:, 0])
+                    * (f[:, 1] if dy else 1 - f[:, 1])
+                    * (f[:, 2] if dz else 1 - f[:, 2])
+                )
+                corner = grid[cover, i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz]
+                out = out + w * corner.astype(x.dtype)
+    return out
+
+
+def task_cost(tc: TaskCost, points: Float[Array, "P 3"], time: Any = 0.0) -> Float[Array, ""]:
+    """The task cost of points predicted ``time`` seconds ahead (see :class:`TaskCost`)."""
+    dtype = points.dtype
+    if tc.mode == TRACKING:
+        target = tc.anchor.astype(dtype) + tc.desired.astype(dtype) * time
+        return jnp.sum(tc.weights.astype(dtype) * jnp.sum((points - target) ** 2, axis=-1))
+    num_c, k = tc.candidates.shape
+    x = points[tc.candidates.reshape(-1)]  # (C K, 3)
+    euclid = safe_norm(x.reshape(num_c, k, 3) - tc.targets.astype(dtype)[:, None, :])
+    if tc.mode == FIELD:
+        cover = jnp.repeat(jnp.arange(num_c), k)
+        # The grid stays in its own dtype (float32: casting it would copy C x nx x ny x nz
+        # values per evaluation); positions and weights are in the points' dtype.
+        field = field_values(tc.grid, tc.origin.astype(dtype), tc.step, cover, x).reshape(num_c, k)
+        # Within one grid step the straight-line distance (as the task's own correspondence
+        # distance), beyond two the field, a smoothstep between: the coarse grid would
+        # otherwise blur the minimum away from the cover point.
+        u = jnp.clip(euclid / tc.step - 1.0, 0.0, 1.0)
+        s = u * u * (3.0 - 2.0 * u)
+        d = (1.0 - s) * euclid + s * field
+    else:
+        d = euclid
+    t = jnp.asarray(tc.temperature, dtype)
+    soft = -t * jax.nn.logsumexp(-d / t, axis=1) + t * jnp.log(jnp.asarray(k, dtype))
+    return jnp.mean(soft)
+
+
+def _empty(num_p: int) -> dict[str, Any]:
+    return {
+        "desired": jnp.zeros((num_p, 3)),
+        "weights": jnp.zeros(num_p),
+        "anchor": jnp.zeros((num_p, 3)),
+    }
+
+
+def tracking_cost(points: Any, desired: Any, weights: Any = None) -> TaskCost:
+    """The ``"tracking"`` :class:`TaskCost`: follow the desired point velocities (P, 3) m/s
+    from the current points, weighted by ``weights`` (P,) (default ones)."""
+    p = jnp.asarray(points)
+    d = jnp.asarray(desired, p.dtype)
+    w = jnp.ones(p.shape[0], p.dtype) if weights is None else jnp.asarray(weights, p.dtype)
+    if d.shape != p.shape or w.shape != (p.shape[0],):
+        raise ValueError(
+            f"desired, weights: expected shapes {p.shape} and ({p.shape[0]},), got "
+            f"{d.shape} and {w.shape}"
+        )
+    return TaskCost(
+        grid=jnp.zeros((1, 1, 1, 1)),
+        origin=jnp.zeros(3),
+        targets=jnp.zeros((1, 3)),
+        candidates=jnp.zeros((1, 1), jnp.int32),
+        desired=d,
+        weights=w,
+        anchor=p,
+        mode=TRACKING,
+    )
+
+
+def make_task_cost(
+    task: Any, points: Any, candidates: int = 4, temperature: float = 0.01, grid: Any = None
+) -> TaskCost:
+    """The :class:`TaskCost` of a :class:`~dirigid_jax.tasks.Task` at the current points (host).
+
+    Candidates: for the fixed correspondence the cover point's own object point; otherwise the
+    ``candidates`` object points nearest to the cover point by the task's correspondence
+    distance now. ``grid`` (from :func:`dirigid_jax.tasks.field_grid`) may be passed to reuse it.
+    """
+    from dirigid_jax.tasks import DIRECT, FIXED, field_grid
+
+    s = task.spec
+    p = np.asarray(points, dtype=float)
+    num_c = s.num_cover
+    k = min(int(candidates), p.shape[0])
+    if s.correspondence == FIXED:
+        cand = np.arange(num_c)[:, None]
+    elif s.correspondence == DIRECT:
+        d = np.linalg.norm(s.cover[:, None, :] - p[None, :, :], axis=-1)
+        cand = np.argsort(d, axis=1)[:, :k]
+    else:
+        cells, link = task.graph.nearest(p)
+        d = task.dist[:, cells] + link[None, :]
+        euclid = np.linalg.norm(s.cover[:, None, :] - p[None, :, :], axis=-1)
+        d = np.where(euclid <= np.sqrt(2.0) * s.grid_step, euclid, d)
+        cand = np.argsort(d, axis=1)[:, :k]
+    use_field = s.correspondence != DIRECT
+    if use_field:
+        g = field_grid(task, fill="extend") if grid is None else grid
+    else:
+        g = np.zeros((num_c, 1, 1, 1), dtype=np.float32)
+    return TaskCost(
+        grid=g if isinstance(g, jax.Array) else jnp.asarray(g),
+        origin=jnp.asarray(task.graph.origin),
+        targets=jnp.asarray(s.cover),
+        candidates=jnp.asarray(cand, dtype=jnp.int32),
+        **_empty(p.shape[0]),
+        step=float(task.graph.step),
+        temperature=float(temperature),
+        mode=FIELD if use_field else DIRECT_MODE,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollout
+# ----------------------------------------------------------------------------------------------
+
+
+def so3_exp(omega: Float[Array, " 3"], h: Any) -> Float[Array, "3 3"]:
+    """``exp([omega]_x h)`` by Rodrigues' formula, with a series near zero (finite derivatives
+    at omega = 0)."""
+    w = omega * h
+    th2 = jnp.sum(w * w)
+    small = th2 < 1e-8
+    safe = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(safe)
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / safe)
+    z = jnp.zeros_like(w[0])
+    k = jnp.stack(
+        [jnp.stack([z, -w[2], w[1]]), jnp.stack([w[2], z, -w[0]]), jnp.stack([-w[1], w[0], z])]
+    )
+    return jnp.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
+
+
+def _ball_halfspace(x: Array, radius: Array, a: Array, b: Array) -> Array:
+    """Exact Euclidean projection of x (6,) onto {|y| <= r} ∩ {a . y <= b} (|a| = 1, or a = 0).
+    If the set is empty (b < -r), the point of the ball deepest into the half-space."""
+    na = safe_norm(a)
+    has = na > 0
+    a_hat = jnp.where(has, a / jnp.where(has, na, 1.0), 0.0)
+    s = jnp.sum(a_hat * x)
+    y_half = x - jnp.maximum(s - b, 0.0) * a_hat
+    n_x = safe_norm(x)
+    y_ball = jnp.where(n_x > radius, x * (radius / jnp.where(n_x > 0, n_x, 1.0)), x)
+    ok_half = safe_norm(y_half) <= radius
+    ok_ball = (jnp.sum(a_hat * y_ball) <= b) | ~has
+    # Both constraints active: the nearest point of the circle {|y| = r, a . y = b}.
+    bb = jnp.clip(b, -radius, radius)
+    perp = x - s * a_hat
+    n_p = safe_norm(perp)
+    ring = jnp.sqrt(jnp.maximum(radius**2 - bb**2, 0.0))
+    unit = jnp.where(n_p > 1e-12, perp / jnp.where(n_p > 1e-12, n_p, 1.0), 0.0)
+    y_both = bb * a_hat + ring * unit
+    return jnp.where(ok_half, y_half, jnp.where(ok_ball, y_ball, y_both))
+
+
+def feasible_twist(
+    spec: NewControllerSpec, gripper_pos: Float[Array, "G 3"], u: Float[Array, "G 6"], h: Any
+) -> Float[Array, "G 6"]:
+    """Each gripper's twist projected onto its velocity ball and its collision half-space
+    ``n . v h >= l_c - l`` at ``gripper_pos`` (the per-gripper sets of C; plan step ``h``)."""
+    s = spec.settings
+    dtype = u.dtype
+    radius = jnp.asarray(s.radius, dtype)
+    prims = as_primitives(spec.gripper_obstacles)
+    out = []
+    for g in range(u.shape[0]):
+        if prims:
+            dist, normal = distance_and_normal(prims, gripper_pos[g])
+            a = jnp.concatenate([-normal.astype(dtype), jnp.zeros(3, dtype)])
+            b = ((dist - s.l_c) / h).astype(dtype)
+        else:
+            a = jnp.zeros(6, dtype)
+            b = jnp.asarray(jnp.inf, dtype)
+        out.append(_ball_halfspace(u[g], radius, a, b))
+    return jnp.stack(out)
+
+
+@pytree_dataclass
+class Rollout:
+    """Predicted trajectory: H + 1 states (the start first) and the H feasible twists."""
+
+    points: Float[Array, "H1 P 3"]
+    gripper_pos: Float[Array, "H1 G 3"]
+    gripper_rot: Float[Array, "H1 G 3 3"]
+    twist: Float[Array, "H G 6"]
+
+
+def rollout(
+    spec: NewControllerSpec, state: ObjectState, raw_plan: Float[Array, "H G 6"], h: Any
+) -> Rollout:
+    """Roll the model forward over the plan (module docstring; pure, vmappable over plans)."""
+    dtype = state.points.dtype
+    params = cast_floats(spec.params, dtype)
+    grasp = spec.obj.grasp
+    held = jnp.any(grasp, axis=0)
+    owner = jnp.argmax(grasp, axis=0)  # the (first) gripper holding each point
+
+    def step(carry: tuple[Array, Array, Array], u: Array) -> Any:
+        p, x, r = carry
+        q = feasible_twist(spec, x, u, h)
+        st = ObjectState(points=p, gripper_pos=x, gripper_rot=r)
+        pdot = predict_velocities(params, spec.obj, st, q, spec.obstacles, h)
+        x_new = x + q[:, :3] * h
+        r_new = jnp.einsum("gij,gjk->gik", r, jax.vmap(lambda w: so3_exp(w, h))(q[:, 3:]))
+        local = jnp.einsum("pji,pj->pi", r[owner], p - x[owner])  # R^T (p - x)
+        rigid = x_new[owner] + jnp.einsum("pij,pj->pi", r_new[owner], local)
+        p_new = jnp.where(held[:, None], rigid, p + pdot * h)
+        return (p_new, x_new, r_new), (p_new, x_new, r_new, q)
+
+    start = (state.points, state.gripper_pos, state.gripper_rot)
+    _, (ps, xs, rs, qs) = jax.lax.scan(step, start, raw_plan.astype(dtype))
+    return Rollout(
+        points=jnp.concatenate([state.points[None], ps]),
+        gripper_pos=jnp.concatenate([state.gripper_pos[None], xs]),
+        gripper_rot=jnp.concatenate([state.gripper_rot[None], rs]),
+        twist=qs,
+    )
+
+
+def watched_pairs(
+    points: Float[Array, "P 3"], rest_distances: Float[Array, "P P"], k: int
+) -> Int[Array, "K 2"]:
+    """The ``k`` pairs (i < j) of the largest current ratio |p_i - p_j| / rest_ij (pure)."""
+    num_p = points.shape[0]
+    d = safe_norm(points[:, None, :] - points[None, :, :])
+    rest = rest_distances.astype(points.dtype)
+    upper = jnp.triu(jnp.ones((num_p, num_p), bool), 1) & (rest > 0)
+    ratio = jnp.where(upper, d / jnp.where(upper, rest, 1.0), -jnp.inf).reshape(-1)
+    k = min(k, num_p * (num_p - 1) // 2)
+    _, flat = jax.lax.top_k(ratio, k)
+    return jnp.stack([flat // num_p, flat % num_p], axis=1).astype(jnp.int32)
+
+
+def _soft_ratio(points: Array, rest: Array, pairs: Array, temperature: float) -> Array:
+    d = safe_norm(points[pairs[:, 0]] - points[pairs[:, 1]])
+    ratio = d / rest[pairs[:, 0], pairs[:, 1]]
+    return temperature * jax.nn.logsumexp(ratio / temperature)
+
+
+def plan_cost(
+    spec: NewControllerSpec,
+    settings: HorizonSettings,
+    tc: TaskCost,
+    state: ObjectState,
+    raw_plan: Float[Array, "H G 6"],
+    pairs: Int[Array, "K 2"] | None = None,
+) -> Float[Array, ""]:
+    """The horizon objective of a raw plan (module docstring), in metres. ``pairs`` (K, 2)
+    restricts the stretching penalty to those pairs (:func:`watched_pairs`); None: all pairs."""
+    h = settings.substeps * spec.settings.dt
+    ro = rollout(spec, state, raw_plan, h)
+    horizon = raw_plan.shape[0]
+    dtype = state.points.dtype
+    w = jnp.arange(1, horizon + 1, dtype=dtype)
+    w = w / jnp.sum(w)
+    times = h * jnp.arange(1, horizon + 1, dtype=dtype)
+    task = jax.vmap(lambda p, t: task_cost(tc, p, t))(ro.points[1:], times)
+    rest = spec.obj.rest_distances.astype(dtype)
+    if settings.stretch_weight > 0:
+        temp = settings.stretch_temperature
+        if pairs is None:
+            gamma = jax.vmap(lambda p: soft_stretch_ratio_core(p, rest, temp))(ro.points[1:])
+        else:
+            gamma = jax.vmap(lambda p: _soft_ratio(p, rest, pairs, temp))(ro.points[1:])
+        stretch = settings.stretch_weight * jnp.maximum(gamma - spec.settings.gamma_s, 0.0) ** 2
+    else:
+        stretch = jnp.zeros(horizon, dtype)
+    effort = settings.effort_weight * jnp.sum(ro.twist**2, axis=(1, 2))
+    return jnp.sum(w * task) + jnp.sum(stretch) / horizon + jnp.sum(effort) / horizon
+
+
+@pytree_dataclass
+class HorizonInfo:
+    """What one replanning call did: costs of the seed chosen and the optimised plan, the
+    executed command's projection status and constraint violation, the seed index (0: zero
+    plan, 1: warm start, 2..: samples) and the predicted task cost after H steps."""
+
+    cost_start: Float[Array, ""]
+    cost_end: Float[Array, ""]
+    seed: Int[Array, ""]
+    status: Int[Array, ""]
+    max_violation: Float[Array, ""]
+    stretching_active: Any
+    predicted_task_cost: Float[Array, ""]
+    iterations: int = static_field(default=0)
+
+
+def plan(
+    spec: NewControllerSpec,
+    settings: HorizonSettings,
+    tc: TaskCost,
+    state: ObjectState,
+    warm: Float[Array, "H G 6"],
+    key: Array,
+) -> tuple[Float[Array, "G 6"], Float[Array, "H G 6"], HorizonInfo]:
+    """One replanning call (pure; jit it): the command to execute now, the optimised raw plan
+    (for the next warm start) and a :class:`HorizonInfo`."""
+    import optax
+
+    dtype = state.points.dtype
+    num_g = state.gripper_pos.shape[0]
+    horizon = settings.horizon
+    warm = warm.astype(dtype)
+    c = build_constraints(
+        spec.settings,
+        state.points,
+        state.gripper_pos,
+        spec.obj.rest_distances,
+        spec.pairs,
+        cast_floats(spec.gripper_obstacles, dtype),
+    )
+
+    pairs = (
+        watched_pairs(state.points, spec.obj.rest_distances, settings.stretch_pairs)
+        if settings.stretch_pairs
+        else None
+    )
+
+    def f(x: Array) -> Array:
+        return plan_cost(spec, settings, tc, state, x, pairs)
+
+    seeds = [jnp.zeros_like(warm), warm]
+    if settings.num_samples:
+        samples = sample_feasible(key, c, settings.num_samples).reshape(-1, num_g, 6)
+        const = jnp.broadcast_to(samples[:, None], (settings.num_samples, horizon, num_g, 6))
+        seeds_arr = jnp.concatenate([jnp.stack(seeds), const.astype(dtype)])
+    else:
+        seeds_arr = jnp.stack(seeds)
+    costs = jax.vmap(f)(seeds_arr)
+    costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
+    best = jnp.argmin(costs)
+    x0 = seeds_arr[best]
+    opt = optax.adam(settings.learning_rate)
+
+    def body(carry: Any, _: Any) -> Any:
+        x, st, bx, bf = carry
+        val, g = jax.value_and_grad(f)(x)
+        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        better = val < bf
+        bx = jnp.where(better, x, bx)
+        bf = jnp.where(better, val, bf)
+        upd, st = opt.update(g, st, x)
+        return (optax.apply_updates(x, upd), st, bx, bf), val
+
+    init = (x0, opt.init(x0), x0, costs[best])
+    (x_last, _, bx, bf), _ = jax.lax.scan(body, init, None, length=settings.iterations)
+    f_last = f(x_last)
+    use_last = f_last < bf
+    x_best = jnp.where(use_last, x_last, bx)
+    f_best = jnp.where(use_last, f_last, bf)
+    h = settings.substeps * spec.settings.dt
+    first = feasible_twist(spec, state.gripper_pos, x_best[0], h)
+    res = project_in_jit(first.reshape(-1), c, spec.backend, LOOP_PROJECTOR)
+    ok = (res.status == Status.SOLVED) | (res.status == Status.FALLBACK)
+    cmd = jnp.where(ok, res.x, 0.0).reshape(num_g, 6)
+    ro = rollout(spec, state, x_best, h)
+    info = HorizonInfo(
+        cost_start=costs[best],
+        cost_end=f_best,
+        seed=best.astype(jnp.int32),
+        status=res.status,
+        max_violation=max_violation(cmd.reshape(-1), c),
+        stretching_active=c.cone_active,
+        predicted_task_cost=task_cost(tc, ro.points[-1], h * horizon),
+        iterations=settings.iterations,
+    )
+    return cmd, x_best, info
+
+
+_plan_jit = jax.jit(plan, static_argnames=("settings",))
+
+
+def _shift(x: np.ndarray) -> np.ndarray:
+    return np.concatenate([x[1:], x[-1:]])
+
+
+class HorizonController:
+    """The receding-horizon controller in the closed loop (a ``LoopController``).
+
+    ``HorizonController(new_controller, task, settings)``: ``new_controller`` supplies the
+    object, model parameters, obstacles and the feasible set's settings (``NewController``);
+    ``task`` is the :class:`~dirigid_jax.tasks.Task` whose cost the plan lowers (None: track
+    the desired velocities passed to each call, :func:`tracking_cost`). Each call
+    builds the :class:`TaskCost` at the current points, replans (warm start: the previous plan,
+    shifted by one plan step every ``substeps`` calls) and returns the command with a dict for
+    the log.
+    """
+
+    def __init__(
+        self,
+        controller: NewController,
+        task: Any,
+        settings: HorizonSettings | None = None,
+        seed: int = 0,
+        name: str = "horizon",
+    ) -> None:
+        from dirigid_jax.tasks import DIRECT, field_grid
+
+        if not isinstance(controller, NewController):
+            raise ValueError(
+                f"controller: expected a NewController, got {type(controller).__name__}"
+            )
+        self.controller = controller
+        self.task = task
+        self.settings = settings or HorizonSettings()
+        self.name = name
+        use_grid = task is not None and task.spec.correspondence != DIRECT
+        # Built once and kept on the device (the largest input of every replanning call).
+        self._grid = jnp.asarray(field_grid(task, fill="extend")) if use_grid else None
+        g = controller.obj.num_grippers
+        self._plan = np.zeros((self.settings.horizon, g, 6))
+        self._key = jax.random.PRNGKey(_checks.integer_setting("seed", seed, 0))
+        self._calls = 0
+        self.last_info: HorizonInfo | None = None
+
+    def reset(self) -> None:
+        self._plan[:] = 0.0
+        self._calls = 0
+
+    def __call__(
+        self, state: ObjectState, desired: Any = None, weights: Any = None, obs: Any = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        spec = self.controller.spec
+        check_state(spec.obj, state)
+        s = self.settings
+        dt = jnp.float32 if s.precision == "float32" else jnp.float64
+        if dt == jnp.float64 and jnp.asarray(0.0, jnp.float64).dtype != jnp.float64:
+            raise ValueError("precision: 'float64' needs jax_enable_x64")
+        state = ObjectState(
+            points=jnp.asarray(state.points, dt),
+            gripper_pos=jnp.asarray(state.gripper_pos, dt),
+            gripper_rot=jnp.asarray(state.gripper_rot, dt),
+        )
+        if self.task is None:
+            if desired is None:
+                raise ValueError("desired: a horizon controller without a task needs it")
+            tc = tracking_cost(state.points, desired, weights)
+        else:
+            tc = make_task_cost(self.task, state.points, s.candidates, s.temperature, self._grid)
+        key = jax.random.fold_in(self._key, self._calls)
+        cmd, new_plan, info = _plan_jit(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
+        cmd = np.asarray(cmd, dtype=float)
+        self._calls += 1
+        self._plan = np.asarray(new_plan, dtype=float)
+        if self._calls % s.substeps == 0:
+            self._plan = _shift(self._plan)
+        self.last_info = info
+        return cmd, {
+            "status": int(info.status),
+            "iterations": s.iterations,
+            "model_evals": (s.num_samples + 2 + 2 * s.iterations + 1) * s.horizon,
+            "objective_start": float(info.cost_start),
+            "objective_end": float(info.cost_end),
+            "iteration_cap": False,
+            "stretching_active": bool(info.stretching_active),
+        }

@@ -1,0 +1,141 @@
+"""Predictive sampling with the simulator as the model: the baseline a user would pick instead of
+a geometric model (as MuJoCo MPC's predictive sampling does).
+
+Each replanning call, from the scene's current state (saved and restored bit-exactly):
+
+1. candidates: the nominal plan (the previous best, shifted by one control step) and noisy
+   copies of it -- Gaussian noise of ``sigma`` times the speed bound on every knot -- each a
+   sequence of ``knots`` piecewise-constant twists of ``substeps`` control steps;
+2. roll candidates out in MuJoCo one after another until the wall-clock ``budget_ms`` is spent
+   (at least the nominal and one noisy candidate are always rolled out);
+3. cost of a rollout: the task error at its end plus ``stretch_weight * relu(gamma - gamma_s)^2``
+   (the simulator's own stretch ratio); the best becomes the nominal plan, its first twist is
+   executed (each gripper's 6-vector scaled into the controller's speed bound).
+
+The simulator sees what no model does (gravity, friction, contacts), but each candidate costs as
+much as simulating its whole horizon.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dirigid_jax.sim.scene import Scene
+
+__all__ = ["SimSamplingController", "SimSamplingSettings"]
+
+
+@dataclass(frozen=True)
+class SimSamplingSettings:
+    """``knots`` x ``substeps`` control steps per rollout; ``budget_ms`` per call; ``sigma``
+    noise scale relative to the speed bound; ``max_samples`` caps the noisy candidates."""
+
+    knots: int = 4
+    substeps: int = 5
+    budget_ms: float = 100.0
+    sigma: float = 0.5
+    max_samples: int = 64
+    stretch_weight: float = 50.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("knots", "substeps", "max_samples"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        for name in ("budget_ms", "sigma", "stretch_weight"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+
+
+def _clip_ball(t: np.ndarray, radius: float) -> np.ndarray:
+    n = np.linalg.norm(t, axis=-1, keepdims=True)
+    return np.where(n > radius, t * (radius / np.maximum(n, 1e-300)), t)
+
+
+class SimSamplingController:
+    """Predictive sampling on ``scene`` for ``task`` (a ``LoopController``; see the module).
+
+    ``radius`` is the per-gripper speed bound (m/s on the 6-vector), the new controller's
+    ``dq_max / dt`` by default. ``last_samples`` and ``last_ms`` record the latest call.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        task: Any,
+        settings: SimSamplingSettings | None = None,
+        radius: float = 0.2,
+        name: str = "sampling-sim",
+    ) -> None:
+        self.scene = scene
+        self.task = task
+        self.settings = settings or SimSamplingSettings()
+        self.radius = float(radius)
+        self.name = name
+        self._rng = np.random.default_rng(self.settings.seed)
+        self._nominal = np.zeros((self.settings.knots, scene.num_grippers, 6))
+        self._calls = 0
+        self.last_samples = 0
+
+    def _rollout(self, plan: np.ndarray) -> float:
+        s = self.settings
+        obs = None
+        for knot in plan:
+            cmd = _clip_ball(knot, self.radius)
+            for _ in range(s.substeps):
+                obs = self.scene.step(cmd)
+        assert obs is not None
+        err = float(self.task.error(obs.points))
+        gamma = float(obs.health.stretch_ratio)
+        excess = max(gamma - float(self.scene.gamma_s), 0.0)
+        return err + s.stretch_weight * excess**2
+
+    def __call__(
+        self, state: Any, desired: Any = None, weights: Any = None, obs: Any = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        s = self.settings
+        t0 = time.perf_counter()
+        saved = self.scene.save_state()
+        best_plan, best_cost = self._nominal, np.inf
+        start_cost = np.nan
+        n = 0
+        try:
+            while n < s.max_samples + 1:
+                if n == 0:
+                    plan = self._nominal
+                else:
+                    noise = self._rng.normal(size=self._nominal.shape) * s.sigma * self.radius
+                    plan = _clip_ball(self._nominal + noise, self.radius)
+                cost = self._rollout(plan)
+                self.scene.load_state(saved)
+                if n == 0:
+                    start_cost = cost
+                if cost < best_cost:
+                    best_plan, best_cost = plan, cost
+                n += 1
+                if n >= 2 and (time.perf_counter() - t0) * 1e3 >= s.budget_ms:
+                    break
+        finally:
+            self.scene.load_state(saved)
+        self.last_samples = n
+        cmd = _clip_ball(best_plan[0], self.radius)
+        self._calls += 1
+        # Shift by one control step: drop a knot once every `substeps` calls.
+        self._nominal = best_plan.copy()
+        if self._calls % s.substeps == 0:
+            self._nominal = np.concatenate([best_plan[1:], best_plan[-1:]])
+        return cmd, {
+            "status": 0,
+            "iterations": n,
+            "model_evals": n * s.knots * s.substeps,
+            "objective_start": float(start_cost),
+            "objective_end": float(best_cost),
+            "iteration_cap": n >= s.max_samples + 1,
+            "stretching_active": False,
+        }
