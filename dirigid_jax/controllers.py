@@ -104,16 +104,18 @@ def controller_objective(
     spec: NewControllerSpec,
     state: ObjectState,
     desired: Float[Array, "P 3"],
-    weights: Float[Array, " P"],
+    weights: Float[Array, " P"] | None,
     twist: Float[Array, "G 6"],
 ) -> Float[Array, ""]:
     """The Eq. 1 objective ``e(qdot) = sqrt(sum_i w_i |pdot_i(qdot) - pdot_d,i|^2)`` (m/s).
 
     Pure and differentiable in every argument (twist, state, desired motion, weights, the
     model parameters in ``spec.params``): the documented entry point for gradients of the
-    controller's objective. ``twist`` may be (G, 6) or (6G,).
+    controller's objective. ``twist`` may be (G, 6) or (6G,); ``weights`` None means ones.
     """
     x = jnp.reshape(twist, (-1,))
+    if weights is None:
+        weights = jnp.ones(state.points.shape[0], state.points.dtype)
     return jnp.sqrt(jnp.maximum(_objective2(spec, state, desired, weights, x), 0.0))
 
 

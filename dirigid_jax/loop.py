@@ -35,6 +35,7 @@ __all__ = [
     "LoopController",
     "NewLoopController",
     "OnlineLoopController",
+    "SamplingLoopController",
     "paper_controller",
     "run_closed_loop",
     "run_scripted",
@@ -74,6 +75,21 @@ class NewLoopController:
     """The paper's controller in the loop (starts every step at qdot = 0, as in the paper)."""
 
     def __init__(self, controller: NewController, name: str = "new") -> None:
+        self.controller = controller
+        self.name = name
+
+    def __call__(
+        self, state: ObjectState, desired: np.ndarray, weights: np.ndarray, obs: Observation
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        q, info = self.controller(state, desired, weights)
+        return np.asarray(q), {k: np.asarray(getattr(info, k)).item() for k in INFO_KEYS}
+
+
+class SamplingLoopController:
+    """The sampling-plus-gradient controller (:class:`~dirigid_jax.sampling.SamplingController`)
+    in the loop."""
+
+    def __init__(self, controller: Any, name: str = "sampling") -> None:
         self.controller = controller
         self.name = name
 

@@ -1,0 +1,93 @@
+"""Horizon controller: ms per replanning call against horizon, samples and iterations.
+
+    python benchmarks/horizon_timing.py --out FILE.json [--quick]
+
+From the settled start of the two task scenes the horizon controller is meant for (rope
+matching the zig path, cloth covering two cylinders), one replanning call -- task cost built on
+the host, seeds scored, Adam iterations through the rollout, the first step projected onto C --
+is timed (median of repeated calls after the compiling first one, blocked on the command), for
+the default settings and variants of one setting each. Planning precision: float32 (the
+default) and float64 for the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _timing
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+VARIANTS = {
+    "default": {},
+    "float64": {"precision": "float64"},
+    "horizon_20": {"horizon": 20},
+    "samples_64": {"num_samples": 64},
+    "iterations_25": {"iterations": 25},
+    "horizon_5": {"horizon": 5},
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="output JSON")
+    ap.add_argument("--quick", action="store_true", help="defaults only, 3 repeats")
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        choices=list(VARIANTS),
+        default=list(VARIANTS),
+        help="which settings to time (default: all)",
+    )
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    from dirigid_jax.experiments.paper_tasks import paper_task
+    from dirigid_jax.horizon import HorizonController, HorizonSettings
+    from dirigid_jax.loop import paper_controller
+    from dirigid_jax.sim import make_scene
+
+    out: dict = {"machine": _timing.machine(), "scenes": {}}
+    for name in ("rope-matching-zig-path", "cloth-covering-two-cylinders"):
+        scene = make_scene(name)
+        task = paper_task(scene)
+        state = scene.object_state(scene.reset())
+        base = paper_controller("new", scene).controller  # type: ignore[attr-defined]
+        rows = {}
+        for label, change in VARIANTS.items():
+            if label not in args.variants or (args.quick and label != "default"):
+                continue
+            settings = dataclasses.replace(HorizonSettings(), **change)
+            h = HorizonController(base, task, settings)
+            t0 = time.perf_counter()
+            h(state)
+            first = time.perf_counter() - t0
+            times = []
+            for _ in range(3 if args.quick else 10):
+                t0 = time.perf_counter()
+                h(state)
+                times.append(time.perf_counter() - t0)
+            rows[label] = {
+                "settings": {
+                    f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)
+                },
+                "first_call_s": first,
+                "ms_per_call_median": float(np.median(times) * 1e3),
+                "ms_per_call_min": float(np.min(times) * 1e3),
+            }
+            print(f"{name} {label}: {rows[label]['ms_per_call_median']:.1f} ms", flush=True)
+        out["scenes"][name] = {"points": scene.num_points, "variants": rows}
+    _timing.write_json(args.out, out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
