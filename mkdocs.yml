@@ -14,6 +14,9 @@ nav:
   - Models: models.md
   - Constraints and controllers: controllers.md
   - Ground truth: ground_truth.md
+  - Tasks, loop and experiments: experiments.md
+  - Library uses: library.md
+  - Horizon control: horizon.md
   - API reference: api.md
 plugins:
   - search
