@@ -51,6 +51,7 @@ from dirigid_jax.controllers import NewController, NewControllerSpec
 from dirigid_jax.geometry import soft_stretch_ratio_core
 from dirigid_jax.models import ObjectState, check_state, predict_velocities
 from dirigid_jax.obstacles import as_primitives, distance_and_normal
+from dirigid_jax.options import VelocityBound
 from dirigid_jax.projection import LOOP_PROJECTOR, project_in_jit
 from dirigid_jax.results import Status
 from dirigid_jax.sampling import sample_feasible
@@ -561,6 +562,19 @@ def _shift(x: np.ndarray) -> np.ndarray:
     return np.concatenate([x[1:], x[-1:]])
 
 
+def _within_speed_bound(cmd: np.ndarray, settings: Any) -> np.ndarray:
+    """The command in float64, shrunk by at most a rounding error so that it satisfies the speed
+    bound ``|q_dot| dt <= dq_max`` (per gripper or joint) in float64 too: a float32 plan that lies
+    on the ball's surface can exceed it by one float32 ulp once widened."""
+    limit = float(settings.dq_max) / float(settings.dt)
+    if VelocityBound(settings.velocity_bound) == VelocityBound.JOINT:
+        norms = np.full(cmd.shape[0], np.linalg.norm(cmd))
+    else:
+        norms = np.linalg.norm(cmd, axis=-1)
+    scale = np.where(norms > limit, limit / np.maximum(norms, 1e-300), 1.0)
+    return cmd * scale[:, None]
+
+
 class HorizonController:
     """The receding-horizon controller in the closed loop (a ``LoopController``).
 
@@ -626,7 +640,7 @@ class HorizonController:
             tc = make_task_cost(self.task, state.points, s.candidates, s.temperature, self._grid)
         key = jax.random.fold_in(self._key, self._calls)
         cmd, new_plan, info = _plan_jit(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
-        cmd = np.asarray(cmd, dtype=float)
+        cmd = _within_speed_bound(np.asarray(cmd, dtype=float), spec.settings)
         self._calls += 1
         self._plan = np.asarray(new_plan, dtype=float)
         if self._calls % s.substeps == 0:

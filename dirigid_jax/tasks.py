@@ -245,7 +245,7 @@ class Task:
         dist = (dist + self._cover_link[:, None]).astype(np.float32)  # + the cover point's link
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npz")
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # unique per process
             np.savez_compressed(tmp, dist=dist)
             tmp.replace(path)
         except OSError:

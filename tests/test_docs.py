@@ -36,13 +36,9 @@ def test_every_readme_snippet_runs_on_its_own(k, tmp_path):
         env=env,
     )
     assert out.returncode == 0, out.stderr[-3000:]
-
-
-def test_readme_usage_example_solves_with_a_nonzero_command():
-    code = README_BLOCKS[0]
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert "SOLVED" in out.stdout and "(29, 3)" in out.stdout
+    if k == 0:  # the usage example: it solves, with a nonzero command
+        assert "SOLVED" in out.stdout and "(29, 3)" in out.stdout
+        assert float(out.stdout.split()[-1]) > 0
 
 
 def test_docs_build_in_strict_mode(tmp_path):

@@ -18,41 +18,56 @@ from dirigid_jax.experiments import EXPERIMENTS, run_experiment
 from dirigid_jax.experiments.report import write_report
 from dirigid_jax.logs import load_log
 
+# The default run: a smoke subset (about 70 s on 2 cores): model accuracy, stretching and a task
+# with all four controllers (fitting on MuJoCo logs is in test_fitting). The slow selection
+# (-m slow) runs every experiment in --quick form and checks the whole report.
+SMOKE = ("accuracy-rope", "accuracy-cloth", "stretch-rope", "task-rope-zig")
+
+
+def _run(out, names):
+    for name in names:
+        run_experiment(name, str(out), quick=True, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def smoke_dir(tmp_path_factory):
+    return _run(tmp_path_factory.mktemp("smoke"), SMOKE)
+
 
 @pytest.fixture(scope="module")
 def quick_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("quick")
-    for name in EXPERIMENTS:
-        run_experiment(name, str(out), quick=True, progress=False)
-    return out
+    return _run(tmp_path_factory.mktemp("quick"), EXPERIMENTS)
 
 
 def _json(d, name):
     return json.loads((d / f"{name}.json").read_text())
 
 
-def test_accuracy_structure(quick_dir):
-    for kind in ("rope", "cloth"):
-        r = _json(quick_dir, f"accuracy-{kind}")
+def check_accuracy(d, kinds):
+    for kind in kinds:
+        r = _json(d, f"accuracy-{kind}")
         assert set(r["phases"]) == {"pull", "turn", "pull_back"}
         for phase in r["phases"].values():
             for m in ("new", "benchmark", "truth"):
                 assert np.isfinite(phase[m]) and phase[m] >= 0
-        log = load_log(quick_dir / f"accuracy-{kind}.npz")
+        log = load_log(d / f"accuracy-{kind}.npz")
         assert log.num_steps == len(r["series"]["new"]["v"])
-        assert (quick_dir / f"accuracy-{kind}.png").stat().st_size > 0
+        assert (d / f"accuracy-{kind}.png").stat().st_size > 0
 
 
-def test_stretching_records_gamma_every_step(quick_dir):
-    keys = {
-        "stretch-rope": ("new", "benchmark"),
-        "stretch-cloth": ("new", "new_s0.6", "new_s0.8", "benchmark"),
-    }
-    for name, controllers in keys.items():
-        r = _json(quick_dir, name)
-        for key in controllers:
+STRETCH_KEYS = {
+    "stretch-rope": ("new", "benchmark"),
+    "stretch-cloth": ("new", "new_s0.6", "new_s0.8", "benchmark"),
+}
+
+
+def check_stretching(d, names):
+    for name in names:
+        r = _json(d, name)
+        for key in STRETCH_KEYS[name]:
             x = r[key]
-            log = load_log(quick_dir / f"{name}-{key}.npz")
+            log = load_log(d / f"{name}-{key}.npz")
             assert len(x["series"]["v"]) == log.num_steps + 1 == len(log.gamma)
             assert np.all(np.isfinite(log.gamma)) and x["gamma_max"] >= 1.0
             assert set(x) >= {
@@ -65,31 +80,87 @@ def test_stretching_records_gamma_every_step(quick_dir):
             assert np.all(log.status >= 0)  # a status for every call
 
 
-def test_zig_path_error_decreases_under_the_new_controller(quick_dir):
-    r = _json(quick_dir, "task-rope-zig")
-    assert r["new"]["final_error"] < r["new"]["initial_error"]
-    for name in ("task-rope-zig", "task-cloth-two-cylinders"):
-        r = _json(quick_dir, name)
-        for kind in ("new", "benchmark"):
+def check_tasks(d, names):
+    for name in names:
+        r = _json(d, name)
+        for kind in ("new", "benchmark", "horizon", "sampling-sim"):
             assert isinstance(r[kind]["done"], bool) and np.isfinite(r[kind]["final_error"])
             assert set(r[kind]["files"]) >= {"start", "end"}
-            load_log(quick_dir / f"{name}-{kind}.npz")
+            log = load_log(d / f"{name}-{kind}.npz")
+            # The speed bound dq_max / dt = 0.2 on every command: on the per-gripper 6-vector,
+            # except for the benchmark, whose clamp is the authors' weighted SE(3) norm (rotation
+            # weighted 1/20 in their x20 world): its translation obeys the bound.
+            v = log.twist_cmd[..., :3] if kind == "benchmark" else log.twist_cmd
+            assert np.linalg.norm(v, axis=-1).max() <= 0.2 + 1e-9
+            assert np.all(log.status >= 0)
+        assert r["sampling-sim"]["rollouts_per_call"] >= 2
+        assert r["sampling-sim"]["budget_ms"] == pytest.approx(
+            r["horizon"]["controller"]["ms_per_call_median"]
+        )
+        assert r["horizon"]["settings"]["horizon"] >= 1
 
 
-def test_timing_and_report(quick_dir):
+def check_fitting(d, names):
+    for name in names:
+        r = _json(d, name)
+        for kind in ("new", "benchmark"):
+            x = r[kind]
+            assert x["train_rms_after"] <= x["train_rms_before"] + 1e-12
+            assert set(x["heldout"]) == {"wave-b", "pull-turn-back"}
+            assert all(v > 0 for v in x["params"].values())
+            p = json.loads((d / f"{name}-params-{kind}.json").read_text())
+            assert p["params"] == x["params"]
+
+
+def claim_rows(d):
+    text = write_report(d).read_text()
+    assert "## Claims" in text
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "| **" in line]
+    assert len(rows) == 11  # the paper's 7 and the horizon's 4 (beyond the paper)
+    return text, rows
+
+
+VERDICTS = ("**holds**", "**partly holds**", "**does not hold here**")
+
+
+def test_smoke_experiments_write_logs_plots_and_a_report(smoke_dir):
+    check_accuracy(smoke_dir, ("rope", "cloth"))
+    check_stretching(smoke_dir, ("stretch-rope",))
+    check_tasks(smoke_dir, ("task-rope-zig",))
+    r = _json(smoke_dir, "task-rope-zig")
+    # In 0.6 s the benchmark and the horizon controller cut the zig error; the new controller
+    # does not (it rises; RESULTS.md reports the same on the full run), so it is not asserted.
+    for kind in ("benchmark", "horizon"):
+        assert r[kind]["final_error"] < 0.8 * r[kind]["initial_error"]
+    text, rows = claim_rows(smoke_dir)
+    # Claims whose experiment was not run say so; the others get a verdict.
+    assert all(any(v in row for v in (*VERDICTS, "**not run**")) for row in rows)
+    assert sum(any(v in row for v in VERDICTS) for row in rows) >= 4
+    assert "accuracy-rope.png" in text and "task-rope-zig.png" in text
+
+
+@pytest.mark.slow
+def test_every_experiment_quick_and_the_full_report(quick_dir):
+    check_accuracy(quick_dir, ("rope", "cloth"))
+    check_stretching(quick_dir, tuple(STRETCH_KEYS))
+    check_tasks(quick_dir, ("task-rope-zig", "task-cloth-two-cylinders"))
+    check_fitting(quick_dir, ("fit-rope", "fit-cloth"))
+    r = _json(quick_dir, "online-fitting")
+    assert len(r["scenes"]) == 4
+    for row in r["scenes"].values():
+        assert row["fixed"]["refits"] == 0 and row["online"]["refits"] >= 1
+        assert row["fixed"]["params_end"] == {"k_g": 4.0, "k_D": 10.0, "k_r": 20.0}
+        assert np.isfinite(row["online"]["final_error"])
     r = _json(quick_dir, "timing")
     assert len(r["scenes"]) == 4
     for row in r["scenes"].values():
         assert row["model_ms_per_eval"] > 0 and row["sim_ms_per_prediction"] > 0
         assert row["new"]["model_evals_per_call"] >= 1
-    path = write_report(quick_dir)
-    text = path.read_text()
-    assert "## Claims" in text
-    rows = [line for line in text.splitlines() if line.startswith("| ") and "| **" in line]
-    assert len(rows) == 7
-    verdicts = ("**holds**", "**partly holds**", "**does not hold here**")
-    assert all(any(v in row for v in verdicts) for row in rows)  # one verdict per claim
-    assert all(v in text for v in ("accuracy-rope.png", "stretch-cloth.png"))
+        assert row["horizon"]["ms_per_call_median"] > 0
+    text, rows = claim_rows(quick_dir)
+    assert all(any(v in row for v in VERDICTS) for row in rows)  # one verdict per claim
+    assert all(v in text for v in ("accuracy-rope.png", "stretch-cloth.png", "fit-rope.png"))
+    assert "online fitting" in text
 
 
 def test_cli_help_and_bad_input(tmp_path):

@@ -130,8 +130,18 @@ OBSTACLES = ob.union(
 )
 
 
-@pytest.mark.parametrize("params", [dj.DirectionalRigidity(), dj.DiminishingRigidity()])
-@pytest.mark.parametrize("obstacles", [None, OBSTACLES])
+@pytest.mark.parametrize(
+    "params, obstacles",
+    [
+        (dj.DirectionalRigidity(), None),
+        (dj.DiminishingRigidity(), None),
+        (dj.DirectionalRigidity(), OBSTACLES),
+        # The projection's derivatives do not depend on the model: the second model with
+        # obstacles is the same check again (25 s), in the slow selection.
+        pytest.param(dj.DiminishingRigidity(), OBSTACLES, marks=pytest.mark.slow),
+    ],
+    ids=["new", "benchmark", "new-obstacles", "benchmark-obstacles"],
+)
 def test_predict_gradients_match_finite_differences(params, obstacles):
     obj, pts, pos, rot, twist = _setup()
 
@@ -143,8 +153,9 @@ def test_predict_gradients_match_finite_differences(params, obstacles):
             params, obj, dj.ObjectState(p, pos, rot), twist, obstacles, 0.05
         )
 
-    check_grads(f_twist, (twist,), order=1, modes=("fwd", "rev"), eps=1e-6)
-    check_grads(f_points, (pts,), order=1, modes=("fwd", "rev"), eps=1e-6)
+    # jit: the same checks, compiled once instead of dispatched op by op (3x faster here).
+    check_grads(jax.jit(f_twist), (twist,), order=1, modes=("fwd", "rev"), eps=1e-6)
+    check_grads(jax.jit(f_points), (pts,), order=1, modes=("fwd", "rev"), eps=1e-6)
 
 
 def test_gradients_with_respect_to_parameters():
@@ -175,16 +186,18 @@ def test_finite_at_zero_twist_held_and_coincident_points(obstacles):
         return dj.predict_velocities(prm, obj, dj.ObjectState(p, pos, rot), t, obstacles, 0.01)
 
     k = jnp.array([params.k_g, params.k_D, params.k_r])
+    fwd = jax.jit(jax.jacfwd(f, argnums=(0, 1, 2)))
+    rev = jax.jit(jax.jacrev(f, argnums=(0, 1, 2)))
     for t in (zero, zero.at[0, 0].set(1e-9), jnp.ones((2, 6)) * 0.1):
-        assert _all_finite(f(t, pts, k))
-        assert _all_finite(jax.jacfwd(f, argnums=(0, 1, 2))(t, pts, k))
-        assert _all_finite(jax.jacrev(f, argnums=(0, 1, 2))(t, pts, k))
+        assert _all_finite(jax.jit(f)(t, pts, k))
+        assert _all_finite(fwd(t, pts, k))
+        assert _all_finite(rev(t, pts, k))
     # Every point coincident (a rope collapsed to a point): still finite.
     same = jnp.broadcast_to(pts[0], pts.shape)
-    assert _all_finite(jax.jacrev(f, argnums=(0, 1))(zero, same, k))
+    assert _all_finite(rev(zero, same, k))
     # k_D = 0 with coincident points: 0 ** 0 = 1, finite derivative in k_D.
     k0 = k.at[1].set(0.0)
-    assert _all_finite(jax.jacrev(f, argnums=2)(jnp.ones((2, 6)), same, k0))
+    assert _all_finite(rev(jnp.ones((2, 6)), same, k0))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -136,10 +136,10 @@ def test_no_obstacles_is_identity_and_zero_velocity_is_finite():
     def f(v):
         return ob.project_velocities(jnp.asarray(pts), v, sphere, 0.01)
 
-    g = jax.jacrev(f)(jnp.zeros((3, 3)))
+    g = jax.jit(jax.jacrev(f))(jnp.zeros((3, 3)))
     assert bool(jnp.all(jnp.isfinite(g)))
     # A query exactly at a sphere's centre: normal is 0, value and gradient stay finite.
-    h = jax.jacrev(lambda x: ob.project_velocities(x, jnp.ones((1, 3)), sphere, 0.01))(
+    h = jax.jit(jax.jacrev(lambda x: ob.project_velocities(x, jnp.ones((1, 3)), sphere, 0.01)))(
         jnp.array([[0, 0, 0.5]])
     )
     assert bool(jnp.all(jnp.isfinite(h)))
@@ -196,14 +196,16 @@ def test_zero_length_capsule_is_a_sphere_with_finite_gradients():
     cap = ob.Capsule(c, c, 0.05)
     sph = ob.Sphere(c, 0.05)
     rng = np.random.default_rng(4)
+    sdf_c, sdf_s = jax.jit(cap.sdf), jax.jit(sph.sdf)
+    ray_c, ray_s = jax.jit(cap.ray_entry), jax.jit(sph.ray_entry)
     for _ in range(20):
         x = jnp.asarray(c + rng.uniform(-0.3, 0.3, 3))
-        assert abs(float(cap.sdf(x)) - float(sph.sdf(x))) < 1e-12
+        assert abs(float(sdf_c(x)) - float(sdf_s(x))) < 1e-12
         delta = jnp.asarray(c - np.asarray(x)) * 2.0
-        (h1, t1), (h2, t2) = cap.ray_entry(x, delta), sph.ray_entry(x, delta)
+        (h1, t1), (h2, t2) = ray_c(x, delta), ray_s(x, delta)
         assert bool(h1) == bool(h2)
         if bool(h1):
             assert abs(float(t1) - float(t2)) < 1e-12
     pts = jnp.asarray(c + 0.1 * rng.standard_normal((4, 3)))
-    g = jax.jacrev(lambda v: ob.project_velocities(pts, v, cap, 0.1))(jnp.ones((4, 3)))
+    g = jax.jit(jax.jacrev(lambda v: ob.project_velocities(pts, v, cap, 0.1)))(jnp.ones((4, 3)))
     assert bool(jnp.all(jnp.isfinite(g)))

@@ -166,6 +166,7 @@ def test_an_observation_is_one_instant(name):
     assert obs.health.grasp_error < 1e-9
 
 
+@pytest.mark.slow  # 100 s of simulated arm motion (about 30 s); the short tracking tests stay default
 def test_arms_track_the_integrated_reference_without_drift():
     s = _fresh("rope-wrapping-cylinder", arms=True)
     rng = np.random.default_rng(0)
@@ -318,6 +319,7 @@ def test_render_frames_and_mp4(tmp_path):
         assert out.stat().st_size > 0
 
 
+@pytest.mark.slow  # MJX compilation (about 25 s); the capsule rope is an optional extra
 def test_mjx_capsule_rope_matches_c_mujoco():
     mjx = pytest.importorskip("mujoco.mjx")
     from dirigid_jax.sim import mjx_rope

@@ -494,7 +494,7 @@ class Scene:
         state = self._raw_state()
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npz")
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # unique per process
             np.savez(tmp, physics=state["physics"], q_cmd=np.asarray(state["q_cmd"]))
             tmp.replace(path)
         except OSError:
