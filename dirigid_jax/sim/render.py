@@ -8,6 +8,7 @@ usable OpenGL, frames are drawn as a matplotlib 3-D scatter of the points and gr
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -124,7 +125,14 @@ def save_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: int = 30) -> P
         return None
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    with imageio.get_writer(p, fps=fps, codec="libx264", macro_block_size=8) as w:
-        for f in frames:
-            w.append_data(np.asarray(f, dtype=np.uint8))  # type: ignore[attr-defined]
+    # imageio-ffmpeg starts ffmpeg with subprocess (fork + exec); JAX warns about any fork in
+    # a process that has started its threads. The child only execs ffmpeg, so the warning
+    # does not apply: silence it here and only here.
+    with warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning
+        )
+        with imageio.get_writer(p, fps=fps, codec="libx264", macro_block_size=8) as w:
+            for f in frames:
+                w.append_data(np.asarray(f, dtype=np.uint8))  # type: ignore[attr-defined]
     return p
