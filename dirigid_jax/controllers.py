@@ -232,7 +232,13 @@ def _as_twist(name: str, x: Any, num_g: int) -> Any:
     """A (G, 6) or (6G,) twist as a flat (6G,) vector (shape always, finite when concrete)."""
     if x is None:
         raise ValueError(f"{name}: expected a (G, 6) twist, got None")
-    t = x if hasattr(x, "shape") and hasattr(x, "dtype") else np.asarray(x, dtype=float)
+    if hasattr(x, "shape") and hasattr(x, "dtype"):
+        t = x
+    else:
+        try:
+            t = np.asarray(x, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{name}: expected a (G, 6) array of floats, got {x!r:.60}") from e
     if tuple(t.shape) not in ((num_g, 6), (6 * num_g,)):
         raise ValueError(
             f"{name}: expected shape (G, 6) = ({num_g}, 6) or (6G,) = ({6 * num_g},), "

@@ -112,11 +112,14 @@ def check_fitting(d, names):
             assert p["params"] == x["params"]
 
 
-def claim_rows(d):
+def claim_rows(d, complete=True):
     text = write_report(d).read_text()
     assert "## Claims" in text
     rows = [line for line in text.splitlines() if line.startswith("| ") and "| **" in line]
-    assert len(rows) == 11  # the paper's 7 and the horizon's 4 (beyond the paper)
+    if complete:
+        assert len(rows) == 11  # the paper's 7 and the horizon's 4 (beyond the paper)
+    else:  # experiments not run: one "not run" row per claim group
+        assert len(rows) >= 7
     return text, rows
 
 
@@ -132,7 +135,7 @@ def test_smoke_experiments_write_logs_plots_and_a_report(smoke_dir):
     # does not (it rises; RESULTS.md reports the same on the full run), so it is not asserted.
     for kind in ("benchmark", "horizon"):
         assert r[kind]["final_error"] < 0.8 * r[kind]["initial_error"]
-    text, rows = claim_rows(smoke_dir)
+    text, rows = claim_rows(smoke_dir, complete=False)
     # Claims whose experiment was not run say so; the others get a verdict.
     assert all(any(v in row for v in (*VERDICTS, "**not run**")) for row in rows)
     assert sum(any(v in row for v in VERDICTS) for row in rows) >= 4
