@@ -18,10 +18,10 @@ from dirigid_jax.experiments import EXPERIMENTS, run_experiment
 from dirigid_jax.experiments.report import write_report
 from dirigid_jax.logs import load_log
 
-# The default run: a smoke subset (about 70 s on 2 cores): model accuracy, stretching and a task
+# The default run: a smoke subset (about 80 s on 2 cores): model accuracy, stretching and a task
 # with all four controllers (fitting on MuJoCo logs is in test_fitting). The slow selection
 # (-m slow) runs every experiment in --quick form and checks the whole report.
-SMOKE = ("accuracy-rope", "accuracy-cloth", "stretch-rope", "task-rope-zig")
+SMOKE = ("accuracy-rope", "stretch-rope", "task-rope-zig")
 
 
 def _run(out, names):
@@ -127,7 +127,7 @@ VERDICTS = ("**holds**", "**partly holds**", "**does not hold here**")
 
 
 def test_smoke_experiments_write_logs_plots_and_a_report(smoke_dir):
-    check_accuracy(smoke_dir, ("rope", "cloth"))
+    check_accuracy(smoke_dir, ("rope",))
     check_stretching(smoke_dir, ("stretch-rope",))
     check_tasks(smoke_dir, ("task-rope-zig",))
     r = _json(smoke_dir, "task-rope-zig")

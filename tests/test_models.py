@@ -234,7 +234,8 @@ def test_weight_ranges(seed, kind, slack, k):
 
 @settings(max_examples=30, deadline=None)
 @given(
-    n=st.integers(2, 40),
+    # Representative lengths (each new length compiles anew): the shortest, short, long.
+    n=st.sampled_from([2, 3, 4, 7, 16, 40]),
     spacing=st.floats(0.005, 0.1),
     speed=st.floats(1e-3, 1.0),
     direction=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(
