@@ -55,6 +55,7 @@ from dirigid_jax.options import VelocityBound
 from dirigid_jax.projection import LOOP_PROJECTOR, project_in_jit
 from dirigid_jax.results import Status
 from dirigid_jax.sampling import sample_feasible
+from dirigid_jax.tasks import DIRECT, FIXED, field_grid, trilinear_corners
 
 __all__ = [
     "HorizonController",
@@ -177,22 +178,9 @@ def field_values(
     """Trilinear interpolation of field ``cover[m]`` at ``x[m]`` for each m (differentiable in
     ``x``; outside the grid the nearest face's value), in the dtype of ``x``. Agrees with
     :func:`dirigid_jax.tasks.trilinear` entry by entry."""
-    shape = jnp.asarray(grid.shape[1:])
-    u = (x - origin[None, :]) / step
-    u = jnp.clip(u, 0.0, (shape - 1).astype(u.dtype)[None, :] - 1e-6)
-    i0 = jnp.floor(u).astype(jnp.int32)
-    f = u - i0
     out = jnp.zeros(x.shape[0], dtype=x.dtype)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                w = (
-                    (f[:, 0] if dx else 1 - f[:, 0])
-                    * (f[:, 1] if dy else 1 - f[:, 1])
-                    * (f[:, 2] if dz else 1 - f[:, 2])
-                )
-                corner = grid[cover, i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz]
-                out = out + w * corner.astype(x.dtype)
+    for i, w in trilinear_corners(grid.shape[1:], origin, step, x):
+        out = out + w * grid[cover, i[:, 0], i[:, 1], i[:, 2]].astype(x.dtype)
     return out
 
 
@@ -263,23 +251,14 @@ def make_task_cost(
     ``candidates`` object points nearest to the cover point by the task's correspondence
     distance now. ``grid`` (from :func:`dirigid_jax.tasks.field_grid`) may be passed to reuse it.
     """
-    from dirigid_jax.tasks import DIRECT, FIXED, field_grid
-
     s = task.spec
     p = np.asarray(points, dtype=float)
     num_c = s.num_cover
     k = min(int(candidates), p.shape[0])
     if s.correspondence == FIXED:
         cand = np.arange(num_c)[:, None]
-    elif s.correspondence == DIRECT:
-        d = np.linalg.norm(s.cover[:, None, :] - p[None, :, :], axis=-1)
-        cand = np.argsort(d, axis=1)[:, :k]
     else:
-        cells, link = task.graph.nearest(p)
-        d = task.dist[:, cells] + link[None, :]
-        euclid = np.linalg.norm(s.cover[:, None, :] - p[None, :, :], axis=-1)
-        d = np.where(euclid <= np.sqrt(2.0) * s.grid_step, euclid, d)
-        cand = np.argsort(d, axis=1)[:, :k]
+        cand = np.argsort(task.correspondence_distances(p), axis=1)[:, :k]
     use_field = s.correspondence != DIRECT
     if use_field:
         g = field_grid(task, fill="extend") if grid is None else grid
@@ -595,8 +574,6 @@ class HorizonController:
         seed: int = 0,
         name: str = "horizon",
     ) -> None:
-        from dirigid_jax.tasks import DIRECT, field_grid
-
         if not isinstance(controller, NewController):
             raise ValueError(
                 f"controller: expected a NewController, got {type(controller).__name__}"

@@ -85,19 +85,12 @@ class NewLoopController:
         return np.asarray(q), {k: np.asarray(getattr(info, k)).item() for k in INFO_KEYS}
 
 
-class SamplingLoopController:
+class SamplingLoopController(NewLoopController):
     """The sampling-plus-gradient controller (:class:`~dirigid_jax.sampling.SamplingController`)
-    in the loop."""
+    in the loop: the same call and ``ControlInfo`` record as :class:`NewLoopController`."""
 
     def __init__(self, controller: Any, name: str = "sampling") -> None:
-        self.controller = controller
-        self.name = name
-
-    def __call__(
-        self, state: ObjectState, desired: np.ndarray, weights: np.ndarray, obs: Observation
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        q, info = self.controller(state, desired, weights)
-        return np.asarray(q), {k: np.asarray(getattr(info, k)).item() for k in INFO_KEYS}
+        super().__init__(controller, name)
 
 
 class BenchmarkLoopController:

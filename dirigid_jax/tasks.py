@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -303,15 +304,22 @@ class Task:
                 )
             idx = np.arange(num_c)
             return idx, self._graph_distance(np.arange(num_c), p, idx)
-        euclid = np.linalg.norm(s.cover[:, None, :] - p[None, :, :], axis=-1)  # (C, P)
-        if s.correspondence == DIRECT:
-            idx = np.argmin(euclid, axis=1)
-            return idx, euclid[np.arange(num_c), idx]
-        cells, link = self.graph.nearest(p)
-        graph = self.dist[:, cells] + link[None, :]
-        d = np.where(euclid <= SQRT2 * s.grid_step, euclid, graph)
+        d = self.correspondence_distances(p)
         idx = np.argmin(d, axis=1)
         return idx, d[np.arange(num_c), idx]
+
+    def correspondence_distances(self, points: Any) -> np.ndarray:
+        """(C, P): the distance of every cover point to every object point that the
+        correspondence minimises -- straight-line for ``direct``; otherwise the graph distance,
+        straight-line within sqrt(2) grid steps."""
+        p = np.asarray(points, dtype=float)
+        s = self.spec
+        euclid = np.linalg.norm(s.cover[:, None, :] - p[None, :, :], axis=-1)  # (C, P)
+        if s.correspondence == DIRECT:
+            return euclid
+        cells, link = self.graph.nearest(p)
+        graph = self.dist[:, cells] + link[None, :]
+        return np.where(euclid <= SQRT2 * s.grid_step, euclid, graph)
 
     def _graph_distance(self, cover: np.ndarray, p: np.ndarray, idx: np.ndarray) -> np.ndarray:
         x = p[idx]
@@ -387,6 +395,29 @@ def field_grid(task: Task, fill: float | str | None = None) -> np.ndarray:
     return out.reshape(dist.shape[0], *g.shape)
 
 
+def trilinear_corners(
+    shape: tuple[int, ...], origin: Any, step: float, x: Any
+) -> list[tuple[Any, Any]]:
+    """The eight ``(index, weight)`` corners of the trilinear cell of each query ``x`` (..., 3)
+    on a grid of ``shape`` (nx, ny, nz): integer indices (..., 3) and weights (...,) that sum to
+    1. Queries outside the grid are clamped to its nearest face."""
+    x = jnp.asarray(x)
+    u = (x - jnp.broadcast_to(origin, x.shape)) / step  # explicit: no implicit rank promotion
+    hi = jnp.broadcast_to((jnp.asarray(shape) - 1).astype(u.dtype) - 1e-6, u.shape)
+    u = jnp.clip(u, 0.0, hi)
+    i0 = jnp.floor(u).astype(jnp.int32)
+    f = u - i0
+    corners = []
+    for d in itertools.product((0, 1), repeat=3):
+        w = (
+            (f[..., 0] if d[0] else 1 - f[..., 0])
+            * (f[..., 1] if d[1] else 1 - f[..., 1])
+            * (f[..., 2] if d[2] else 1 - f[..., 2])
+        )
+        corners.append((i0 + jnp.broadcast_to(jnp.asarray(d, dtype=jnp.int32), i0.shape), w))
+    return corners
+
+
 def trilinear(
     grid: Float[Array, "C nx ny nz"],
     origin: Float[Array, " 3"],
@@ -395,19 +426,7 @@ def trilinear(
 ) -> Float[Array, " C"]:
     """Trilinear interpolation of C fields at one point (pure JAX, differentiable in ``x``);
     points outside the grid take the value at the nearest grid face."""
-    shape = jnp.asarray(grid.shape[1:])
-    u = (x - origin) / step
-    u = jnp.clip(u, 0.0, (shape - 1).astype(u.dtype) - 1e-6)
-    i0 = jnp.floor(u).astype(jnp.int32)
-    f = u - i0
     out = jnp.zeros(grid.shape[0], dtype=grid.dtype)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                w = (
-                    (f[0] if dx else 1 - f[0])
-                    * (f[1] if dy else 1 - f[1])
-                    * (f[2] if dz else 1 - f[2])
-                )
-                out = out + w * grid[:, i0[0] + dx, i0[1] + dy, i0[2] + dz]
+    for i, w in trilinear_corners(grid.shape[1:], origin, step, x):
+        out = out + w * grid[:, i[0], i[1], i[2]]
     return out
