@@ -14,6 +14,7 @@ import argparse
 import os
 import sys
 import time
+from pathlib import Path
 
 __all__ = ["main"]
 
@@ -131,6 +132,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "fit":
             from dirigid_jax.experiments.fitting import fit_command
 
+            for label, paths in (("LOGS", args.logs), ("--holdout", args.holdout)):
+                for p in paths:
+                    if not Path(p).is_file():
+                        raise ValueError(f"{label}: no log file at {p}")
             r = fit_command(
                 args.logs + [h for h in args.holdout if h not in args.logs],
                 args.holdout,

@@ -183,7 +183,7 @@ def test_transitions_from_a_log_and_bad_input(tmp_path):
         fit_.fit(dj.DirectionalRigidity(), [])
 
 
-def test_fit_command_on_mujoco_logs(tmp_path):
+def test_fit_command_on_mujoco_logs(tmp_path, capsys):
     """Two short scripted MuJoCo rope runs: fit on one, judge on the other, load the result."""
     from dirigid_jax.cli import main
     from dirigid_jax.experiments.common import load_params
@@ -225,3 +225,6 @@ def test_fit_command_on_mujoco_logs(tmp_path):
     assert float(p.k_g) == pytest.approx(r["params"]["k_g"])
     assert main(["fit", paths[0], "--model", "new", "--out", str(tmp_path / "x.txt")]) == 2
     assert main(["fit", paths[0], "--holdout", paths[0], "--model", "new", "--out", str(out)]) == 2
+    missing = str(tmp_path / "missing.npz")
+    assert main(["fit", missing, "--model", "new", "--out", str(out)]) == 2
+    assert "LOGS: no log file" in capsys.readouterr().err
