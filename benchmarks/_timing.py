@@ -34,6 +34,33 @@ def sample_seconds(
     return np.asarray(samples)
 
 
+def paired_samples(
+    fn_a: Callable[[], Any], fn_b: Callable[[], Any], repeats: int, warmup: int = 3, inner: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-call wall times of two functions sampled in alternation (A B, B A, ...), every call
+    blocked on its own output: a single-call latency comparison that neither side can win by
+    queueing asynchronous dispatches, and that machine noise hits on both sides alike."""
+    for _ in range(warmup):
+        jax.block_until_ready(fn_a())
+        jax.block_until_ready(fn_b())
+
+    def one(fn: Callable[[], Any]) -> float:
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            jax.block_until_ready(fn())
+        return (time.perf_counter() - t0) / inner
+
+    a, b = [], []
+    for k in range(repeats):
+        if k % 2:
+            b.append(one(fn_b))
+            a.append(one(fn_a))
+        else:
+            a.append(one(fn_a))
+            b.append(one(fn_b))
+    return np.asarray(a), np.asarray(b)
+
+
 def machine() -> dict[str, Any]:
     dev = jax.devices()[0]
     return {

@@ -4,6 +4,9 @@
 
 Directional-rigidity model (no obstacles) on rope 29/39 (1 and 2 grippers) and cloth 20x20 and
 30x50 (2 grippers), float64 and float32. Every timing blocks on the output; figures are medians.
+The validated call (:func:`dirigid_jax.predict`) and the bare jitted core are sampled in
+alternation, each call blocked on its own result; ``validated_over_jit`` is the median of the
+paired ratios.
 The paper's Table II (ms per prediction, i7-8700K, C++) is stored alongside.
 """
 
@@ -119,12 +122,14 @@ def main(argv=None) -> int:
             assert out.dtype == dtype, (out.dtype, dtype)
             ref = numpy_predict(pts, pos, rot, closest, rho, theta, twist)
             err = float(np.abs(np.asarray(out) - ref).max())
-            singles = _timing.sample_seconds(
-                lambda: dj.predict(params, obj, state, tw_j), reps, inner=5
+            raw = jax.jit(dj.predict_velocities)  # the same call without the Python-side checks
+            singles, raws = _timing.paired_samples(
+                lambda: dj.predict(params, obj, state, tw_j),
+                lambda: raw(params, obj, state, tw_j),
+                reps,
+                inner=5,
             )
             single = float(np.median(singles))
-            raw = jax.jit(dj.predict_velocities)  # the same call without the Python-side checks
-            raws = _timing.sample_seconds(lambda: raw(params, obj, state, tw_j), reps, inner=5)
             batch = _timing.median_seconds(
                 lambda: dj.batch_predict(params, obj, state, tws_j), max(5, reps // 5)
             )
@@ -141,6 +146,7 @@ def main(argv=None) -> int:
                 "single_us_p10": float(np.percentile(singles, 10)) * 1e6,
                 "jit_only_us": float(np.median(raws)) * 1e6,
                 "jit_only_us_p10": float(np.percentile(raws, 10)) * 1e6,
+                "validated_over_jit": float(np.median(singles / raws)),
                 "batch_us_per_candidate": batch * 1e6 / args.batch,
                 "numpy_us": npy * 1e6,
                 "numpy_over_single": npy / single,
@@ -156,7 +162,8 @@ def main(argv=None) -> int:
             cases.append(row)
             print(
                 f"{kind:5s} P={npts:5d} G={g} {dtype.name:7s} single {single * 1e6:8.1f} us "
-                f"(p10 {row['single_us_p10']:6.1f}, jit-only {row['jit_only_us']:6.1f})  "
+                f"(p10 {row['single_us_p10']:6.1f}, jit-only {row['jit_only_us']:6.1f}, "
+                f"ratio {row['validated_over_jit']:4.2f})  "
                 f"batch {batch * 1e6 / args.batch:8.3f} us/cand  numpy {npy * 1e6:8.1f} us"
                 + (f"  {row['candidates_per_second']:.3g} cand/s" if args.gpu_candidates else "")
             )

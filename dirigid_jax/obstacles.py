@@ -42,6 +42,8 @@ __all__ = [
     "as_primitives",
     "distance_and_normal",
     "from_description",
+    "point_terms",
+    "project_given",
     "project_onto_obstacles",
     "project_velocities",
     "to_description",
@@ -384,18 +386,24 @@ def distance_and_normal(obstacles: Any, x: Vec3) -> tuple[Scalar, Vec3]:
     return d[k], n[k]
 
 
-def _project_one(prims: tuple[Primitive, ...], p: Vec3, v: Vec3, dt: Scalar) -> Vec3:
-    """Eq. 9 for one point: slide the part of the predicted step beyond the entry point.
-
-    A point on or inside the union (its SDF, the minimum over primitives, is <= 0) uses the
-    union's outward normal at the point and lambda = 0 when moving inward. A point outside uses
-    the earliest exact ray entry over the primitives and the normal at that entry point.
-    """
-    delta = v * dt
+def point_terms(prims: tuple[Primitive, ...], p: Vec3) -> tuple[Bool[Array, ""], Vec3]:
+    """The velocity-independent half of Eq. 9 for one point: whether it is on or inside the
+    union (its SDF, the minimum over primitives, is <= 0) and the union's outward normal there.
+    Batched scoring computes it once per control step instead of once per candidate."""
     sdfs = jnp.stack([prim.sdf(p) for prim in prims])
     k_in = jnp.argmin(sdfs)
     n_in = jnp.stack([prim.outward_normal(p) for prim in prims])[k_in]
-    inside = sdfs[k_in] <= 0.0
+    return sdfs[k_in] <= 0.0, n_in
+
+
+def project_given(
+    prims: tuple[Primitive, ...], p: Vec3, v: Vec3, dt: Scalar, inside: Any, n_in: Vec3
+) -> Vec3:
+    """Eq. 9 for one point given its :func:`point_terms`: slide the part of the predicted step
+    beyond the entry point. A point on or inside the union uses the normal ``n_in`` and
+    lambda = 0 when moving inward; a point outside uses the earliest exact ray entry over the
+    primitives and the normal at that entry point."""
+    delta = v * dt
     entries = [prim.ray_entry(p, delta) for prim in prims]
     ray_hits = jnp.stack([h for h, _ in entries])
     ts = jnp.where(ray_hits, jnp.stack([t for _, t in entries]), jnp.inf)
@@ -408,6 +416,12 @@ def _project_one(prims: tuple[Primitive, ...], p: Vec3, v: Vec3, dt: Scalar) -> 
     n = jnp.where(inside, n_in, n_ray)
     projected = v - (1.0 - lam) * jnp.dot(n, v) * n
     return jnp.where(hit, projected, v)
+
+
+def _project_one(prims: tuple[Primitive, ...], p: Vec3, v: Vec3, dt: Scalar) -> Vec3:
+    """Eq. 9 for one point (:func:`point_terms`, then :func:`project_given`)."""
+    inside, n_in = point_terms(prims, p)
+    return project_given(prims, p, v, dt, inside, n_in)
 
 
 def project_velocities(

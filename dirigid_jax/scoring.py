@@ -38,7 +38,7 @@ from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import ConstraintSet, build_constraints, violations
 from dirigid_jax.controllers import NewControllerSpec
 from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state
-from dirigid_jax.obstacles import as_primitives, project_velocities
+from dirigid_jax.obstacles import as_primitives, point_terms, project_given
 
 __all__ = [
     "FEASIBLE_TOL",
@@ -69,9 +69,13 @@ class ScoringProblem:
     rot: Float[Array, "G P"]  # theta * w_r
     lever: Float[Array, "G P 3"]  # p_i - x_g
     gripper_rot: Float[Array, "G 3 3"]
-    rot_map: Float[Array, "3G P 3"]  # omega (stacked, gripper frames) -> rotational velocities
+    rot_map: Float[Array, "3 3G P"]  # omega (stacked, gripper frames) -> rotational velocity
+    #   components x, y, z (one (3G, P) matrix each)
     k_g: Float[Array, ""]
     near: Int[Array, " K"]  # points that may meet an obstacle within one step (padded with -1)
+    near_inside: Bool[Array, " K"]  # Eq. 9's candidate-independent terms of the near points
+    near_normal: Float[Array, "K 3"]
+    far_weights: Float[Array, " P"]  # the weights with the (valid) near points zeroed
     constraints: ConstraintSet
     obstacles: tuple[Any, ...]
     dt: float = static_field(default=0.01)
@@ -189,11 +193,24 @@ def problem_core(
         -2,
     )  # (G, P, 3, 3) = [r]_x
     blocks = -(theta * w_r)[..., None, None] * jnp.einsum("gpij,gjk->gpik", skew, state.gripper_rot)
-    rot_map = jnp.transpose(blocks, (0, 3, 1, 2)).reshape(3 * blocks.shape[0], num_p, 3)
+    # (G, P, 3 out, 3 in) -> (3 out, G, 3 in, P) -> (3 out, 3G, P)
+    rot_map = jnp.transpose(blocks, (2, 0, 3, 1)).reshape(3, 3 * blocks.shape[0], num_p)
+    near = jnp.asarray(near, dtype=jnp.int32)
+    idx = jnp.maximum(near, 0)
+    keep = near >= 0
+    w = jnp.asarray(weights).astype(dtype)
+    if prims and near.shape[0]:
+        inside, normal = jax.vmap(point_terms, in_axes=(None, 0))(prims, p[idx])
+    else:
+        inside, normal = jnp.zeros(near.shape, bool), jnp.zeros((near.shape[0], 3), dtype)
+    # zero the weights of the valid near points (a max-scatter: the -1 padding maps to index 0
+    # too, and must not overwrite a valid entry there)
+    is_near = jnp.zeros(num_p, bool).at[idx].max(keep) if near.shape[0] else jnp.zeros(num_p, bool)
+    far_w = jnp.where(is_near, 0.0, w)
     return ScoringProblem(
         points=p,
         desired=jnp.asarray(desired).astype(dtype),
-        weights=jnp.asarray(weights).astype(dtype),
+        weights=w,
         dhat=dhat,
         dvalid=valid,
         rho=rho,
@@ -203,7 +220,10 @@ def problem_core(
         gripper_rot=state.gripper_rot,
         rot_map=rot_map,
         k_g=jnp.asarray(params.k_g, dtype),
-        near=jnp.asarray(near, dtype=jnp.int32),
+        near=near,
+        near_inside=inside,
+        near_normal=normal,
+        far_weights=far_w,
         constraints=c,
         obstacles=prims,
         dt=spec.settings.dt,
@@ -212,28 +232,34 @@ def problem_core(
 
 def _chunk(problem: ScoringProblem, twists: Array) -> tuple[Array, Array]:
     """Objective and largest violation of a chunk of candidates (C, G, 6), vectorised over the
-    chunk: two small matrix products per gripper and elementwise work on (C, P) arrays."""
+    chunk. Velocities stay as three (C, P) component arrays (x, y, z): a trailing axis of 3
+    defeats the CPU's vector units, and the components fuse into a few elementwise loops."""
     pr = problem
     num_g = pr.rho.shape[0]
-    v = twists[:, :, :3]
     omega = twists[:, :, 3:].reshape(twists.shape[0], 3 * num_g)
-    pdot = jnp.einsum("cj,jpk->cpk", omega, pr.rot_map)  # rotational part (C, P, 3)
+    comps = [omega @ pr.rot_map[k] for k in range(3)]  # rotational part, 3 x (C, P)
     for g in range(num_g):
-        vg = v[:, g, :]
+        vg = twists[:, g, :3]
         nv = safe_norm(vg)
         dots = vg @ pr.dhat[g].T  # (C, P)
         ok = pr.dvalid[g][None, :] & (nv > DIRECTION_EPS)[:, None]
         cos = jnp.where(ok, dots / jnp.where(nv > 0, nv, 1.0)[:, None], 1.0)
         a = pr.trans[g][None, :] * jnp.exp(pr.k_g * pr.rho[g][None, :] * (cos - 1.0))
-        pdot = pdot + a[:, :, None] * vg[:, None, :]
+        comps = [comps[k] + a * vg[:, k : k + 1] for k in range(3)]
+    e2 = sum(
+        jnp.sum(pr.far_weights[None, :] * (comps[k] - pr.desired[None, :, k]) ** 2, axis=1)
+        for k in range(3)
+    )
     if pr.obstacles and pr.near.shape[0]:
+        # Eq. 9 on the points within reach only; the rest of the objective used far_weights.
         idx = jnp.maximum(pr.near, 0)
-        proj = jax.vmap(lambda pd: project_velocities(pr.points[idx], pd, pr.obstacles, pr.dt))(
-            pdot[:, idx]
+        pd = jnp.stack([comps[k][:, idx] for k in range(3)], axis=-1)  # (C, K, 3)
+        one = jax.vmap(project_given, in_axes=(None, 0, 0, None, 0, 0))
+        proj = jax.vmap(one, in_axes=(None, None, 0, None, None, None))(
+            pr.obstacles, pr.points[idx], pd, pr.dt, pr.near_inside, pr.near_normal
         )
-        keep = (pr.near >= 0)[None, :, None]
-        pdot = pdot.at[:, idx].set(jnp.where(keep, proj, pdot[:, idx]))
-    e2 = jnp.sum(pr.weights[None, :] * jnp.sum((pdot - pr.desired[None]) ** 2, axis=-1), axis=1)
+        w_near = jnp.where(pr.near >= 0, pr.weights[idx], 0.0)
+        e2 = e2 + jnp.sum(w_near[None, :] * jnp.sum((proj - pr.desired[idx][None]) ** 2, -1), 1)
     viol = jax.vmap(lambda t: jnp.max(violations(t.reshape(-1), pr.constraints)))(twists)
     return jnp.sqrt(jnp.maximum(e2, 0.0)), viol
 

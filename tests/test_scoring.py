@@ -85,6 +85,25 @@ def test_objective_near_obstacles_equals_full_projection_inside_the_ball():
     np.testing.assert_allclose(s.objective, e, rtol=1e-12, atol=1e-14)
 
 
+def test_near_point_zero_with_padding_keeps_its_projection():
+    """Regression: the near list is padded with -1, which maps to index 0; a valid near point 0
+    must still be projected and must not also count unprojected."""
+    rng = np.random.default_rng(5)
+    ctrl, state, desired, weights = _rope_problem(rng, obstacles=False)
+    p1 = np.asarray(state.points)[1]
+    obs = (ob.Sphere(p1 - np.array([0.0, 0.0, 0.1005]), 0.1),)  # 0.5 mm below point 1
+    ctrl = dj.NewController(ctrl.obj, ctrl.pairs, obstacles=obs, settings=SETTINGS)
+    problem = make_problem(ctrl.spec, state, desired, weights)
+    near = np.asarray(problem.near)
+    assert 0 in near[near >= 0] and (near < 0).any(), near
+    assert float(problem.far_weights[0]) == 0.0
+    x = sample_feasible(jax.random.PRNGKey(1), problem.constraints, 40).reshape(40, 2, 6)
+    x = x.at[:, 0, 2].set(-jnp.abs(x[:, 0, 2]))  # gripper 0 moves down: point 0 meets the sphere
+    s = score(problem, x)
+    e = _objectives(ctrl, state, desired, weights, x)
+    np.testing.assert_allclose(s.objective, e, rtol=1e-12, atol=1e-14)
+
+
 def test_cloth_problem_and_float32():
     rng = np.random.default_rng(4)
     pts, rest, grasp, pos, rot = cloth_case(rng)
