@@ -7,6 +7,14 @@ Synthetic states after the paper's scenes: rope 29 and 39 (both ends held), clot
 30x50 (two corners held), each with stretching inactive (slack) and active (stretched 15 %
 beyond gamma_s), a table plane as obstacle, and a Dijkstra-like desired motion (every point
 pulled toward a goal offset). Medians over repeated calls, blocked on the output.
+
+For the new controller (JAX backend) each row also carries ``profile``: where one call's time
+goes. Each part is timed inside one compiled loop of many calls (no dispatch in it) and
+multiplied by the counts the call reports: building the feasible set (the O(P^2) stretch ratio
+of Eq. 11, the avoidance vectors, the collision rows), objective evaluations, gradient
+evaluations (value and gradient), projections (Dykstra); ``dispatch_and_checks_ms`` is the
+validated call minus the bare jitted function, ``rest_ms`` what the parts leave unexplained
+(line-search bookkeeping, the loop itself).
 """
 
 from __future__ import annotations
@@ -24,7 +32,8 @@ import _timing
 import dirigid_jax as dj
 from dirigid_jax import controllers as ctl
 from dirigid_jax import obstacles as ob
-from dirigid_jax.constraints import ConstraintSettings
+from dirigid_jax.constraints import ConstraintSettings, build_constraints
+from dirigid_jax.projection import project_dykstra
 
 PAPER_TABLE_I_S = {
     "rope-wrapping-cylinder": {"benchmark": 0.0055, "new": 0.0342},
@@ -72,6 +81,74 @@ def desired_for(state, goal_offset=(0.0, 0.3, -0.1)):
     d = (goal - pts) / 0.01 * 0.01
     d[:, 0] += np.linspace(-0.2, 0.2, len(pts))
     return d
+
+
+def _in_loop_seconds(fn, x, n: int = 40) -> float:
+    """Seconds per call of ``fn(x)`` inside one jitted loop of ``n`` calls (the input nudged
+    each time, so that nothing is hoisted out of the loop)."""
+
+    def body(i, acc):
+        out = fn(jax.tree_util.tree_map(lambda a: a + 1e-12 * i, x))
+        return acc + sum(jax.numpy.sum(o) for o in jax.tree_util.tree_leaves(out))
+
+    loop = jax.jit(lambda: jax.lax.fori_loop(0, n, body, 0.0))
+    return _timing.median_seconds(loop, 7) / n
+
+
+def profile(c, state, desired, q, info) -> dict:
+    """Where one call of the new controller goes (see the module docstring); ``q`` and
+    ``info`` are the call's command and report."""
+    spec = c.spec
+    w = jax.numpy.ones(state.points.shape[0], state.points.dtype)
+    x0 = jax.numpy.asarray(0.05 * np.random.default_rng(2).standard_normal(12))
+
+    def f2(x):
+        return ctl._objective2(spec, state, desired, w, x)
+
+    def build(pts):
+        return build_constraints(
+            spec.settings,
+            pts,
+            state.gripper_pos,
+            spec.obj.rest_distances,
+            spec.pairs,
+            spec.gripper_obstacles,
+        )
+
+    cs = build(state.points)
+    # A projection as the loop meets it: the command plus a gradient-sized step off it.
+    step = 0.5 * float(cs.radius) * np.random.default_rng(3).standard_normal(12)
+    x_proj = jax.numpy.asarray(np.asarray(q).reshape(-1) + step)
+    parts = {
+        "build_constraints": (_in_loop_seconds(build, state.points), 1),
+        "objective": (_in_loop_seconds(f2, x0), int(info.model_evals)),
+        "value_and_gradient": (
+            _in_loop_seconds(jax.value_and_grad(f2), x0),
+            int(info.gradient_evals),
+        ),
+        "projection": (
+            _in_loop_seconds(lambda x: project_dykstra(x, cs).x, x_proj),
+            int(info.projections),
+        ),
+    }
+    w_j = jax.numpy.asarray(w)
+    d_j = jax.numpy.asarray(desired)
+    z = jax.numpy.zeros(12)
+    calls, bares = _timing.paired_samples(
+        lambda: c(state, desired)[0],
+        lambda: ctl._new_control_jit(spec, state, d_j, w_j, z)[0],
+        21,
+    )
+    call, bare = float(np.median(calls)), float(np.median(bares))
+    out = {f"{k}_ms_each": t * 1e3 for k, (t, _) in parts.items()}
+    out.update({f"{k}_count": n for k, (_, n) in parts.items()})
+    out.update({f"{k}_ms": t * n * 1e3 for k, (t, n) in parts.items()})
+    explained = sum(t * n for t, n in parts.values()) * 1e3
+    out["call_ms"] = call * 1e3
+    out["bare_jitted_ms"] = bare * 1e3
+    out["dispatch_and_checks_ms"] = (call - bare) * 1e3
+    out["rest_ms"] = bare * 1e3 - explained
+    return out
 
 
 def main(argv=None) -> int:
@@ -145,6 +222,24 @@ def main(argv=None) -> int:
                         objective_start=float(info.objective_start),
                         objective_end=float(info.objective_end),
                         projections=int(info.projections),
+                    )
+                if (name, backend) == ("new", "jax"):
+                    row["profile"] = profile(c, state, desired, q, info)
+                    pf = row["profile"]
+                    print(
+                        "      profile ms: "
+                        + ", ".join(
+                            f"{k} {pf[k + '_ms']:.3f} ({pf[k + '_count']}x)"
+                            for k in (
+                                "build_constraints",
+                                "objective",
+                                "value_and_gradient",
+                                "projection",
+                            )
+                        )
+                        + f"; call {pf['call_ms']:.3f}, bare jitted {pf['bare_jitted_ms']:.3f}"
+                        + f", dispatch+checks {pf['dispatch_and_checks_ms']:.3f}"
+                        + f", rest {pf['rest_ms']:.3f}"
                     )
                 cases.append(row)
                 row_ms[(name, backend)] = ms
