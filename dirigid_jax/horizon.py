@@ -361,6 +361,9 @@ def rollout(
     grasp = spec.obj.grasp
     held = jnp.any(grasp, axis=0)
     owner = jnp.argmax(grasp, axis=0)  # the (first) gripper holding each point
+    # One-hot (P, G) selection instead of indexing by ``owner``: the same values, and under
+    # reverse mode a small matrix product instead of a scatter-add (slow on the CPU).
+    pick = jax.nn.one_hot(owner, grasp.shape[0], dtype=dtype) * held[:, None]
 
     def step(carry: tuple[Array, Array, Array], u: Array) -> Any:
         p, x, r = carry
@@ -369,8 +372,9 @@ def rollout(
         pdot = predict_velocities(params, spec.obj, st, q, spec.obstacles, h)
         x_new = x + q[:, :3] * h
         r_new = jnp.einsum("gij,gjk->gik", r, jax.vmap(lambda w: so3_exp(w, h))(q[:, 3:]))
-        local = jnp.einsum("pji,pj->pi", r[owner], p - x[owner])  # R^T (p - x)
-        rigid = x_new[owner] + jnp.einsum("pij,pj->pi", r_new[owner], local)
+        r_own = jnp.einsum("pg,gij->pij", pick, r)
+        local = jnp.einsum("pji,pj->pi", r_own, p - pick @ x)  # R^T (p - x)
+        rigid = pick @ x_new + jnp.einsum("pg,gij,pj->pi", pick, r_new, local)
         p_new = jnp.where(held[:, None], rigid, p + pdot * h)
         return (p_new, x_new, r_new), (p_new, x_new, r_new, q)
 

@@ -375,6 +375,18 @@ def _first(hits: list[Any], ts: list[Any]) -> tuple[Bool[Array, ""], Scalar]:
     return jnp.any(h), jnp.min(t)
 
 
+def _pick(values: Array, k: Any) -> Array:
+    """``values[k]`` along the first axis of a small stack (one entry per primitive), as a
+    masked sum: under ``vmap`` and reverse mode an elementwise select rather than a gather and
+    its scatter-add, which made the gradient of Eq. 9 7x dearer than its value on the CPU."""
+    if values.shape[0] == 1:
+        return values[0]
+    sel = (jnp.arange(values.shape[0]) == k).reshape((-1,) + (1,) * (values.ndim - 1))
+    if values.dtype == jnp.bool_:
+        return jnp.any(sel & values, axis=0)
+    return jnp.sum(jnp.where(sel, values, jnp.zeros((), values.dtype)), axis=0)
+
+
 def distance_and_normal(obstacles: Any, x: Vec3) -> tuple[Scalar, Vec3]:
     """Signed distance to the nearest primitive and its outward normal at ``x`` (one point)."""
     prims = as_primitives(obstacles)
@@ -383,7 +395,7 @@ def distance_and_normal(obstacles: Any, x: Vec3) -> tuple[Scalar, Vec3]:
     d = jnp.stack([p.sdf(x) for p in prims])
     n = jnp.stack([p.outward_normal(x) for p in prims])
     k = jnp.argmin(d)
-    return d[k], n[k]
+    return _pick(d, k), _pick(n, k)
 
 
 def point_terms(prims: tuple[Primitive, ...], p: Vec3) -> tuple[Bool[Array, ""], Vec3]:
@@ -392,8 +404,8 @@ def point_terms(prims: tuple[Primitive, ...], p: Vec3) -> tuple[Bool[Array, ""],
     Batched scoring computes it once per control step instead of once per candidate."""
     sdfs = jnp.stack([prim.sdf(p) for prim in prims])
     k_in = jnp.argmin(sdfs)
-    n_in = jnp.stack([prim.outward_normal(p) for prim in prims])[k_in]
-    return sdfs[k_in] <= 0.0, n_in
+    n_in = _pick(jnp.stack([prim.outward_normal(p) for prim in prims]), k_in)
+    return _pick(sdfs, k_in) <= 0.0, n_in
 
 
 def project_given(
@@ -408,10 +420,11 @@ def project_given(
     ray_hits = jnp.stack([h for h, _ in entries])
     ts = jnp.where(ray_hits, jnp.stack([t for _, t in entries]), jnp.inf)
     k_ray = jnp.argmin(ts)
-    lam_ray = jnp.where(ray_hits[k_ray], ts[k_ray], 1.0)
+    hit_ray = _pick(ray_hits, k_ray)
+    lam_ray = jnp.where(hit_ray, _pick(ts, k_ray), 1.0)
     entry = p + lam_ray * delta
-    n_ray = jnp.stack([prim.outward_normal(entry) for prim in prims])[k_ray]
-    hit = jnp.where(inside, jnp.dot(v, n_in) < 0.0, ray_hits[k_ray])
+    n_ray = _pick(jnp.stack([prim.outward_normal(entry) for prim in prims]), k_ray)
+    hit = jnp.where(inside, jnp.dot(v, n_in) < 0.0, hit_ray)
     lam = jnp.where(inside, 0.0, lam_ray)
     n = jnp.where(inside, n_in, n_ray)
     projected = v - (1.0 - lam) * jnp.dot(n, v) * n
