@@ -32,6 +32,7 @@ from dirigid_jax.options import Gradient, resolve
 from dirigid_jax.results import Status
 
 __all__ = [
+    "LineSearch",
     "OptimizerSettings",
     "PGState",
     "central_gradient",
@@ -100,6 +101,21 @@ class PGState:
     projections: Int[Array, ""]
     fallback: Bool[Array, ""]  # some projection needed the Clarabel fallback
     status: Int[Array, ""]  # Status of the start (INFEASIBLE / SOLVER_ERROR end the run)
+
+
+@pytree_dataclass
+class LineSearch:
+    """State of the backtracking line search inside one :func:`pg_step`."""
+
+    k: Int[Array, ""]  # trials so far
+    step: Float[Array, ""]  # the next trial's step length (m/s)
+    accepted: Bool[Array, ""]  # a trial lowered e
+    fixed: Bool[Array, ""]  # a trial projected back onto the current iterate
+    x: Float[Array, " n"]  # the accepted point (the current iterate until one is)
+    f: Float[Array, ""]  # e at x
+    evals: Int[Array, ""]
+    projections: Int[Array, ""]
+    fallback: Bool[Array, ""]
 
 
 def central_gradient(f: Objective, x: Array, h: float) -> Array:
@@ -177,11 +193,11 @@ def pg_step(
     step0 = jnp.asarray(step0, x.dtype)
     fixed_tol = opt.fixed_point_tol * step0
 
-    def ls_cond(t: dict[str, Any]) -> Array:
-        return (t["k"] <= opt.max_backtracks) & ~t["accepted"] & ~t["fixed"]
+    def ls_cond(t: LineSearch) -> Array:
+        return (t.k <= opt.max_backtracks) & ~t.accepted & ~t.fixed
 
-    def ls_body(t: dict[str, Any]) -> dict[str, Any]:
-        trial = x + t["step"] * d
+    def ls_body(t: LineSearch) -> LineSearch:
+        trial = x + t.step * d
         inside = feasible(trial)
         proj, st = jax.lax.cond(
             inside, lambda y: (y, jnp.asarray(Status.SOLVED, jnp.int32)), project, trial
@@ -192,41 +208,44 @@ def pg_step(
         # The projection returned (almost) the current iterate: x is a fixed point of the
         # projected step in this direction; smaller steps project there too.
         fixed = good & (safe_norm(proj - x) <= fixed_tol)
-        return {
-            "k": t["k"] + 1,
-            "step": t["step"] * opt.shrink,
-            "accepted": accepted & ~fixed,
-            "fixed": fixed,
-            "x": jnp.where(accepted & ~fixed, proj, t["x"]),
-            "f": jnp.where(accepted & ~fixed, f_try, t["f"]),
-            "evals": t["evals"] + 1,
-            "proj": t["proj"] + (~inside).astype(jnp.int32),
-            "fallback": t["fallback"] | (st == Status.FALLBACK),
-        }
+        take = accepted & ~fixed
+        return LineSearch(
+            k=t.k + 1,
+            step=t.step * opt.shrink,
+            accepted=take,
+            fixed=fixed,
+            x=jnp.where(take, proj, t.x),
+            f=jnp.where(take, f_try, t.f),
+            evals=t.evals + 1,
+            projections=t.projections + (~inside).astype(jnp.int32),
+            fallback=t.fallback | (st == Status.FALLBACK),
+        )
 
-    t0 = {
-        "k": jnp.asarray(0, jnp.int32),
-        "step": step0,
-        "accepted": jnp.asarray(False),
-        "fixed": jnp.asarray(False),
-        "x": x,
-        "f": fx,
-        "evals": jnp.asarray(0, jnp.int32),
-        "proj": jnp.asarray(0, jnp.int32),
-        "fallback": jnp.asarray(False),
-    }
+    zero = jnp.asarray(0, jnp.int32)
+    no = jnp.asarray(False)
+    t0 = LineSearch(
+        k=zero,
+        step=step0,
+        accepted=no,
+        fixed=no,
+        x=x,
+        f=fx,
+        evals=zero,
+        projections=zero,
+        fallback=no,
+    )
     t = jax.lax.while_loop(ls_cond, ls_body, t0)
-    rel = (fx - t["f"]) / jnp.maximum(fx, jnp.finfo(fx.dtype).tiny)
-    done = ~t["accepted"] | (rel < opt.rel_tol) | (safe_norm(g) == 0)
+    rel = (fx - t.f) / jnp.maximum(fx, jnp.finfo(fx.dtype).tiny)
+    done = ~t.accepted | (rel < opt.rel_tol) | (safe_norm(g) == 0)
     return PGState(
-        x=t["x"],
-        f=t["f"],
+        x=t.x,
+        f=t.f,
         iteration=s.iteration + 1,
         done=done,
-        model_evals=s.model_evals + t["evals"] + fd_evals,
+        model_evals=s.model_evals + t.evals + fd_evals,
         gradient_evals=s.gradient_evals + g_evals,
-        projections=s.projections + t["proj"],
-        fallback=s.fallback | t["fallback"],
+        projections=s.projections + t.projections,
+        fallback=s.fallback | t.fallback,
         status=s.status,
     )
 
