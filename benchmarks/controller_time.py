@@ -83,6 +83,9 @@ def desired_for(state, goal_offset=(0.0, 0.3, -0.1)):
     return d
 
 
+_BARE = jax.jit(ctl.new_control)  # the pure controller, without the wrapper's checks
+
+
 def _in_loop_seconds(fn, x, n: int = 40) -> float:
     """Seconds per call of ``fn(x)`` inside one jitted loop of ``n`` calls (the input nudged
     each time, so that nothing is hoisted out of the loop)."""
@@ -102,8 +105,8 @@ def profile(c, state, desired, q, info) -> dict:
     w = jax.numpy.ones(state.points.shape[0], state.points.dtype)
     x0 = jax.numpy.asarray(0.05 * np.random.default_rng(2).standard_normal(12))
 
-    def f2(x):
-        return ctl._objective2(spec, state, desired, w, x)
+    def objective(x):  # e(qdot), what each line-search trial evaluates
+        return dj.controller_objective(spec, state, desired, w, x)
 
     def build(pts):
         return build_constraints(
@@ -121,9 +124,9 @@ def profile(c, state, desired, q, info) -> dict:
     x_proj = jax.numpy.asarray(np.asarray(q).reshape(-1) + step)
     parts = {
         "build_constraints": (_in_loop_seconds(build, state.points), 1),
-        "objective": (_in_loop_seconds(f2, x0), int(info.model_evals)),
+        "objective": (_in_loop_seconds(objective, x0), int(info.model_evals)),
         "value_and_gradient": (
-            _in_loop_seconds(jax.value_and_grad(f2), x0),
+            _in_loop_seconds(jax.value_and_grad(objective), x0),
             int(info.gradient_evals),
         ),
         "projection": (
@@ -136,7 +139,7 @@ def profile(c, state, desired, q, info) -> dict:
     z = jax.numpy.zeros(12)
     calls, bares = _timing.paired_samples(
         lambda: c(state, desired)[0],
-        lambda: ctl._new_control_jit(spec, state, d_j, w_j, z)[0],
+        lambda: _BARE(spec, state, d_j, w_j, z)[0],
         21,
     )
     call, bare = float(np.median(calls)), float(np.median(bares))

@@ -233,24 +233,31 @@ def grasp_geometry(rest_distances: Float[Array, "P P"], grasp: Bool[Array, "G P"
 SOFT_STRETCH_TEMPERATURE = 1e-3
 
 
-def _pair_ratios(
+def _pair_squares(
     p: Float[Array, "P 3"], sq: Float[Array, " P"], rest: Float[Array, "P P"], idx: Int[Array, " C"]
-) -> tuple[Float[Array, "C P"], Bool[Array, "C P"]]:
-    """|p_i - p_j| / rest[i, j] for the rows ``idx`` (-1 = padding) and the mask of real pairs.
+) -> tuple[Float[Array, "C P"], Float[Array, "C P"], Bool[Array, "C P"]]:
+    """|p_i - p_j|^2 and rest[i, j] for the rows ``idx`` (-1 = padding), and the mask of real
+    pairs (the diagonal, rest = 0, and the padding are masked out).
 
     ``p`` is centred on its centroid and ``sq = |p|^2``: the distances come from one (C, P)
     matrix product, ``|p_i - p_j|^2 = |p_i|^2 + |p_j|^2 - 2 p_i . p_j``. Centring bounds the
     rounding of that identity by ``2 eps R^2`` (R the object's size, not its distance from the
     origin): for a 0.3 x 0.5 m cloth in float32, 5e-5 relative on its 1 cm edges, wherever it
-    is. 8x faster on the CPU than forming the (C, P, 3) differences (measured, P = 1500). The
-    square root is guarded, so coincident points have gradient 0 (not NaN); the diagonal
-    (rest = 0) is masked.
+    is. 8x faster on the CPU than forming the (C, P, 3) differences (measured, P = 1500).
     """
     valid = idx >= 0
     i = jnp.where(valid, idx, 0)
     d2 = sq[i][:, None] + sq[None, :] - 2.0 * (p[i] @ p.T)
     r = rest[i]
-    ok = valid[:, None] & (r > 0)
+    return d2, r, valid[:, None] & (r > 0)
+
+
+def _pair_ratios(
+    p: Float[Array, "P 3"], sq: Float[Array, " P"], rest: Float[Array, "P P"], idx: Int[Array, " C"]
+) -> tuple[Float[Array, "C P"], Bool[Array, "C P"]]:
+    """|p_i - p_j| / rest[i, j] for the rows ``idx`` (:func:`_pair_squares`) and the mask of
+    real pairs. The square root is guarded, so coincident points have gradient 0 (not NaN)."""
+    d2, r, ok = _pair_squares(p, sq, rest, idx)
     d = safe_sqrt(jnp.where(ok, d2, 0.0))
     return jnp.where(ok, d / jnp.where(ok, r, 1.0), 0.0), ok
 
@@ -273,8 +280,9 @@ def stretch_ratio_core(
     """max_{i != j} |p_i - p_j| / rest[i, j] (Eq. 11), ``chunk`` rows at a time (pure, no checks).
 
     Memory is O(chunk * P); distances from one matrix product per block on centred points
-    (see :func:`_pair_ratios` for the rounding bound). The gradient is the subgradient of the maximum that JAX defines
-    (the ratio's gradient at the maximising pair, shared equally between tied pairs); it is
+    (see :func:`_pair_squares` for the rounding bound). The gradient is the subgradient of the
+    maximum that JAX defines (the ratio's gradient at the maximising pair, shared equally between
+    tied pairs); it is
     finite everywhere, also at rest (every neighbour pair tied at 1) and for coincident points.
     """
     p, sq = _centred(points)
@@ -285,11 +293,7 @@ def stretch_ratio_core(
         # The squared ratio |p_i - p_j|^2 / rest^2 per pair and one square root of the
         # maximum: no root per pair (1.6x faster at P = 1500 on the CPU, measured); the
         # maximum and its (sub)gradient are those of the ratio itself.
-        valid = idx >= 0
-        i = jnp.where(valid, idx, 0)
-        d2 = sq[i][:, None] + sq[None, :] - 2.0 * (p[i] @ p.T)
-        r = rest[i]
-        ok = valid[:, None] & (r > 0)
+        d2, r, ok = _pair_squares(p, sq, rest, idx)
         return jnp.max(jnp.where(ok, jnp.maximum(d2, 0.0) / jnp.where(ok, r * r, 1.0), 0.0))
 
     return safe_sqrt(jnp.max(jax.lax.map(block, blocks)))

@@ -201,12 +201,13 @@ def problem_core(
     w = jnp.asarray(weights).astype(dtype)
     if prims and near.shape[0]:
         inside, normal = jax.vmap(point_terms, in_axes=(None, 0))(prims, p[idx])
-    else:
+        # The near points' objective terms come from their projected velocities: zero their
+        # weights here (a max-scatter: the -1 padding maps to index 0 too, and must not
+        # overwrite a valid entry there).
+        far_w = jnp.where(jnp.zeros(num_p, bool).at[idx].max(keep), 0.0, w)
+    else:  # nothing is projected (:func:`_chunk` skips Eq. 9): every point counts as far
         inside, normal = jnp.zeros(near.shape, bool), jnp.zeros((near.shape[0], 3), dtype)
-    # zero the weights of the valid near points (a max-scatter: the -1 padding maps to index 0
-    # too, and must not overwrite a valid entry there)
-    is_near = jnp.zeros(num_p, bool).at[idx].max(keep) if near.shape[0] else jnp.zeros(num_p, bool)
-    far_w = jnp.where(is_near, 0.0, w)
+        far_w = w
     return ScoringProblem(
         points=p,
         desired=jnp.asarray(desired).astype(dtype),
