@@ -104,6 +104,19 @@ def test_near_point_zero_with_padding_keeps_its_projection():
     np.testing.assert_allclose(s.objective, e, rtol=1e-12, atol=1e-14)
 
 
+def test_near_list_without_obstacles_changes_nothing():
+    """A near list handed to problem_core without obstacles projects nothing and must keep
+    every point in the objective."""
+    rng = np.random.default_rng(6)
+    ctrl, state, desired, weights = _rope_problem(rng, obstacles=False)
+    w = jnp.asarray(weights)
+    d = jnp.asarray(desired)
+    plain = scoring.problem_core(ctrl.spec, state, d, w, np.zeros(0, np.int32))
+    listed = scoring.problem_core(ctrl.spec, state, d, w, np.arange(8, dtype=np.int32))
+    x = _candidates(rng, 2, 16, scale=0.1)
+    np.testing.assert_array_equal(score(listed, x).objective, score(plain, x).objective)
+
+
 def test_cloth_problem_and_float32():
     rng = np.random.default_rng(4)
     pts, rest, grasp, pos, rot = cloth_case(rng)
