@@ -101,8 +101,12 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "list":
-        for k, v in DESCRIPTIONS.items():
-            print(f"{k:26s} {v}")
+        try:
+            for k, v in DESCRIPTIONS.items():
+                print(f"{k:26s} {v}")
+            sys.stdout.flush()
+        except BrokenPipeError:  # `dirigid list | head`: the reader left, no traceback
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering; must precede `import mujoco`
     import jax
