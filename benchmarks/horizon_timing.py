@@ -27,6 +27,7 @@ import _timing
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+SCENES = ("rope-matching-zig-path", "cloth-covering-two-cylinders")
 VARIANTS = {
     "default": {},
     "float64": {"precision": "float64"},
@@ -48,6 +49,13 @@ def main(argv: list[str] | None = None) -> int:
         default=list(VARIANTS),
         help="which settings to time (default: all)",
     )
+    ap.add_argument(
+        "--scenes",
+        nargs="+",
+        choices=list(SCENES),
+        default=list(SCENES),
+        help="which task scenes to time (default: both)",
+    )
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from dirigid_jax.experiments.paper_tasks import paper_task
@@ -56,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     from dirigid_jax.sim import make_scene
 
     out: dict = {"machine": _timing.machine(), "scenes": {}}
-    for name in ("rope-matching-zig-path", "cloth-covering-two-cylinders"):
+    for name in args.scenes:
         scene = make_scene(name)
         task = paper_task(scene)
         state = scene.object_state(scene.reset())

@@ -1,0 +1,112 @@
+"""Where the validated ``predict`` spends its time beyond the bare jitted core.
+
+    python benchmarks/predict_overhead.py --out FILE.json [--quick]
+
+One case per row (rope 39 with two grippers, cloth 30 x 50, float32, no obstacles). Five ways
+of making the same prediction are sampled round-robin, every call blocked on its own result:
+
+- ``bare``: ``jax.jit(predict_velocities)`` with every argument passed explicitly;
+- ``flag_unread``: the same core compiled with the finiteness flag as a second output, only the
+  velocities waited for;
+- ``flag_read``: as ``flag_unread``, and the flag read back to the host (``bool``);
+- ``validated``: :func:`dirigid_jax.predict` with a JAX-array twist (shape checks + the flag);
+- ``validated_numpy``: :func:`dirigid_jax.predict` with a NumPy twist (checked on the host, then
+  transferred).
+
+Medians in microseconds and the ratios to ``bare``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _timing
+from model_eval import make_case
+
+import dirigid_jax as dj
+
+
+def round_robin(fns: dict, repeats: int, inner: int = 5) -> dict[str, np.ndarray]:
+    """Per-call wall times of every function, sampled in rotating order, each call blocked."""
+    names = list(fns)
+    for name in names:
+        for _ in range(3):
+            jax.block_until_ready(fns[name]())
+    out: dict[str, list[float]] = {n: [] for n in names}
+    for k in range(repeats):
+        order = names[k % len(names) :] + names[: k % len(names)]
+        for name in order:
+            fn = fns[name]
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                jax.block_until_ready(fn())
+            out[name].append((time.perf_counter() - t0) / inner)
+    return {n: np.asarray(v) for n, v in out.items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="output JSON")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats (smoke run)")
+    args = ap.parse_args(argv)
+    repeats = 21 if args.quick else 201
+    bare = jax.jit(dj.predict_velocities)
+
+    def with_flag(params, obj, state, twist, obstacles, dt):  # type: ignore[no-untyped-def]
+        out = dj.predict_velocities(params, obj, state, twist, obstacles, dt)
+        return out, jnp.all(jnp.isfinite(twist))
+
+    flagged = jax.jit(with_flag)
+    rows = []
+    for kind, n in (("rope", 39), ("cloth", (30, 50))):
+        obj, state, params, *_ = make_case(kind, n, 2, np.dtype(np.float32))
+        rng = np.random.default_rng(1)
+        tw_np = (0.1 * rng.standard_normal((2, 6))).astype(np.float32)
+        tw = jnp.asarray(tw_np)
+        dt = 0.01
+
+        def flag_read():  # type: ignore[no-untyped-def]
+            out, ok = flagged(params, obj, state, tw, None, dt)
+            if not bool(ok):
+                raise ValueError("twist")
+            return out
+
+        fns = {
+            "bare": lambda: bare(params, obj, state, tw, None, dt),
+            "flag_unread": lambda: flagged(params, obj, state, tw, None, dt)[0],
+            "flag_read": flag_read,
+            "validated": lambda: dj.predict(params, obj, state, tw),
+            "validated_numpy": lambda: dj.predict(params, obj, state, tw_np),
+        }
+        samples = round_robin(fns, repeats)
+        med = {k: float(np.median(v)) * 1e6 for k, v in samples.items()}
+        row = {
+            "object": kind,
+            "points": int(state.points.shape[0]),
+            "dtype": "float32",
+            "median_us": med,
+            "p10_us": {k: float(np.percentile(v, 10)) * 1e6 for k, v in samples.items()},
+            "over_bare": {k: med[k] / med["bare"] for k in med},
+        }
+        rows.append(row)
+        print(
+            f"{kind:5s} P={row['points']:5d} "
+            + "  ".join(f"{k} {v:7.1f} us ({row['over_bare'][k]:.2f}x)" for k, v in med.items())
+        )
+    _timing.write_json(
+        args.out,
+        {"benchmark": "predict_overhead", "machine": _timing.machine(), "cases": rows},
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
