@@ -5,7 +5,9 @@
 One case per row (rope 39 with two grippers, cloth 30 x 50, float32, no obstacles). Five ways
 of making the same prediction are sampled round-robin, every call blocked on its own result:
 
-- ``bare``: ``jax.jit(predict_velocities)`` with every argument passed explicitly;
+- ``bare_defaults``: ``jax.jit(predict_velocities)`` given only (params, obj, state, twist), so
+  ``obstacles`` and ``dt`` are the function's defaults (trace-time constants, nothing to transfer);
+- ``bare``: the same jitted function with every argument passed explicitly (``dt`` a Python float);
 - ``flag_unread``: the same core compiled with the finiteness flag as a second output, only the
   velocities waited for;
 - ``flag_read``: as ``flag_unread``, and the flag read back to the host (``bool``);
@@ -75,11 +77,12 @@ def main(argv=None) -> int:
 
         def flag_read():  # type: ignore[no-untyped-def]
             out, ok = flagged(params, obj, state, tw, None, dt)
-            if not bool(ok):
+            if not ok.item():
                 raise ValueError("twist")
             return out
 
         fns = {
+            "bare_defaults": lambda: bare(params, obj, state, tw),
             "bare": lambda: bare(params, obj, state, tw, None, dt),
             "flag_unread": lambda: flagged(params, obj, state, tw, None, dt)[0],
             "flag_read": flag_read,

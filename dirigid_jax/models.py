@@ -326,7 +326,7 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return plain(params, obj, state, t, *rest)
     out, ok = checked(params, obj, state, t, *rest)
-    if not isinstance(ok, jax.core.Tracer) and not bool(ok):
+    if not isinstance(ok, jax.core.Tracer) and not ok.item():  # item(): a cheaper read than bool
         raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return out
 
