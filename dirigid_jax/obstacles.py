@@ -6,8 +6,11 @@ Each primitive is a frozen pytree with three pure methods for a single query poi
 * ``ray_entry(p, delta)``: ``(hit, t)`` for the segment ``p + t * delta``, ``t`` in [0, 1): the
   exact fraction at which a segment starting *outside* first enters the solid. ``hit`` is False
   when it does not (``t`` is then 1).
-* ``outward_normal(x)``: the outward unit normal, the normalised gradient of ``sdf`` (exact on faces; at
-  box edges and corners one of the adjacent face normals).
+* ``outward_normal(x)``: the outward unit normal, the normalised gradient of ``sdf``, in closed
+  form for every primitive (equal to ``safe_normalize(jax.grad(sdf))`` with JAX's conventions at
+  kinks: |s| has slope +1 at 0, tied maxima share their gradient equally; the tests compare the
+  two). Closed form matters for speed: the autodiff normal made every derivative of Eq. 9 a
+  second derivative of the SDF.
 
 Everything is written with safe norms and double-``where`` guards so that values *and* gradients
 stay finite for zero-length segments, points at a centre, and tangent rays.
@@ -107,13 +110,34 @@ class Obstacle(Protocol):
 
 
 class _Primitive:
-    """Shared method: the outward normal as the normalised SDF gradient."""
+    """Shared method: the outward normal as the normalised SDF gradient (by autodiff; every
+    primitive overrides it in closed form, and the tests use this one as the reference)."""
 
     def sdf(self, x: Vec3) -> Scalar:  # pragma: no cover - overridden
         raise NotImplementedError
 
     def outward_normal(self, x: Vec3) -> Vec3:
+        return self.autodiff_normal(x)
+
+    def autodiff_normal(self, x: Vec3) -> Vec3:
+        """``safe_normalize(jax.grad(sdf)(x))``: the reference for the closed forms."""
         return safe_normalize(jax.grad(self.sdf)(x))
+
+
+def _sign(s: Array) -> Array:
+    """d|s|/ds as JAX defines it: +1 at s = 0."""
+    return jnp.where(s >= 0, 1.0, -1.0).astype(s.dtype)
+
+
+def _kink_normal(d0: Scalar, d1: Scalar, g0: Vec3, g1: Vec3) -> Vec3:
+    """Normalised gradient of ``min(max(d0, d1), 0) + |max((d0, d1), 0)|`` given the gradients
+    g0, g1 of d0, d1 (the cylinder's distance; outside: the excess-weighted sum, inside: the
+    larger one's, half each at a tie)."""
+    outside = (d0 > 0) | (d1 > 0)
+    g_out = jnp.maximum(d0, 0.0) * g0 + jnp.maximum(d1, 0.0) * g1
+    w0 = jnp.where(d0 > d1, 1.0, jnp.where(d0 == d1, 0.5, 0.0)).astype(d0.dtype)
+    g_in = w0 * g0 + (1.0 - w0) * g1
+    return safe_normalize(jnp.where(outside, g_out, g_in))
 
 
 @pytree_dataclass
@@ -129,6 +153,9 @@ class Sphere(_Primitive):
 
     def sdf(self, x: Vec3) -> Scalar:
         return safe_norm(x - self.center) - self.radius
+
+    def outward_normal(self, x: Vec3) -> Vec3:
+        return safe_normalize(x - self.center)
 
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
         return _sphere_entry(p - self.center, delta, self.radius)
@@ -187,6 +214,15 @@ class Capsule(_Primitive):
         )
         return safe_norm(x - (self.a + s * w)) - self.radius
 
+    def outward_normal(self, x: Vec3) -> Vec3:
+        # From the closest point of the segment (the clamp's own derivative is orthogonal).
+        w = self.b - self.a
+        ww = jnp.dot(w, w)
+        s = jnp.clip(
+            jnp.where(ww > 0, jnp.dot(x - self.a, w) / jnp.where(ww > 0, ww, 1.0), 0.0), 0.0, 1.0
+        )
+        return safe_normalize(x - (self.a + s * w))
+
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
         w = self.b - self.a
         length = safe_norm(w)
@@ -234,6 +270,14 @@ class Cylinder(_Primitive):
         d = jnp.stack([rho - self.radius, jnp.abs(s) - self.half_length])
         return jnp.minimum(jnp.max(d), 0.0) + safe_norm(jnp.maximum(d, 0.0))
 
+    def outward_normal(self, x: Vec3) -> Vec3:
+        m = x - self.center
+        s = jnp.dot(m, self.axis)
+        radial = m - s * self.axis
+        d0 = safe_norm(radial) - self.radius
+        d1 = jnp.abs(s) - self.half_length
+        return _kink_normal(d0, d1, safe_normalize(radial), _sign(s) * self.axis)
+
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
         m = p - self.center
         h_side, t_side = _cylinder_side_entry(
@@ -280,6 +324,14 @@ class Box(_Primitive):
         local = self.rotation.T @ (x - self.center)
         q = jnp.abs(local) - self.half_extents
         return safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q), 0.0)
+
+    def outward_normal(self, x: Vec3) -> Vec3:
+        local = self.rotation.T @ (x - self.center)
+        q = jnp.abs(local) - self.half_extents
+        top = q == jnp.max(q)
+        g_in = top / jnp.sum(top)  # the largest q's axis (shared equally at a tie)
+        g = jnp.where(jnp.any(q > 0), jnp.maximum(q, 0.0), g_in.astype(q.dtype))
+        return safe_normalize(self.rotation @ (g * _sign(local)))
 
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
         lp = self.rotation.T @ (p - self.center)
@@ -375,6 +427,37 @@ def _first(hits: list[Any], ts: list[Any]) -> tuple[Bool[Array, ""], Scalar]:
     return jnp.any(h), jnp.min(t)
 
 
+def _runs(prims: tuple[Primitive, ...]) -> list[tuple[Any, bool]]:
+    """The primitives in order, each run of consecutive primitives of one type stacked into one
+    batched primitive (leaves with a leading axis): ``(primitive, batched)`` pairs. Eq. 9 then
+    evaluates a run by one ``vmap`` instead of one copy of its operations per primitive -- for a
+    few hundred points the number of operations, not the arithmetic, bounds XLA on the CPU."""
+    out: list[tuple[Any, bool]] = []
+    i = 0
+    while i < len(prims):
+        j = i + 1
+        while j < len(prims) and type(prims[j]) is type(prims[i]):
+            j += 1
+        if j - i == 1:
+            out.append((prims[i], False))
+        else:
+            out.append((jax.tree.map(lambda *xs: jnp.stack(xs), *prims[i:j]), True))
+        i = j
+    return out
+
+
+def _each(runs: list[tuple[Any, bool]], fn: Any) -> Any:
+    """``fn(primitive)`` for every primitive of :func:`_runs`, stacked along a new first axis in
+    the primitives' order (``fn`` may return a tuple of arrays)."""
+    parts = [
+        jax.vmap(fn)(q) if batched else jax.tree.map(lambda a: a[None], fn(q))
+        for q, batched in runs
+    ]
+    if len(parts) == 1:
+        return parts[0]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+
+
 def _pick(values: Array, k: Any) -> Array:
     """``values[k]`` along the first axis of a small stack (one entry per primitive), as a
     masked sum: under ``vmap`` and reverse mode an elementwise select rather than a gather and
@@ -392,8 +475,9 @@ def distance_and_normal(obstacles: Any, x: Vec3) -> tuple[Scalar, Vec3]:
     prims = as_primitives(obstacles)
     if not prims:
         return jnp.asarray(jnp.inf, dtype=x.dtype), jnp.zeros_like(x)
-    d = jnp.stack([p.sdf(x) for p in prims])
-    n = jnp.stack([p.outward_normal(x) for p in prims])
+    runs = _runs(prims)
+    d = _each(runs, lambda q: q.sdf(x))
+    n = _each(runs, lambda q: q.outward_normal(x))
     k = jnp.argmin(d)
     return _pick(d, k), _pick(n, k)
 
@@ -402,9 +486,10 @@ def point_terms(prims: tuple[Primitive, ...], p: Vec3) -> tuple[Bool[Array, ""],
     """The velocity-independent half of Eq. 9 for one point: whether it is on or inside the
     union (its SDF, the minimum over primitives, is <= 0) and the union's outward normal there.
     Batched scoring computes it once per control step instead of once per candidate."""
-    sdfs = jnp.stack([prim.sdf(p) for prim in prims])
+    runs = _runs(prims)
+    sdfs = _each(runs, lambda q: q.sdf(p))
     k_in = jnp.argmin(sdfs)
-    n_in = _pick(jnp.stack([prim.outward_normal(p) for prim in prims]), k_in)
+    n_in = _pick(_each(runs, lambda q: q.outward_normal(p)), k_in)
     return _pick(sdfs, k_in) <= 0.0, n_in
 
 
@@ -416,14 +501,14 @@ def project_given(
     lambda = 0 when moving inward; a point outside uses the earliest exact ray entry over the
     primitives and the normal at that entry point."""
     delta = v * dt
-    entries = [prim.ray_entry(p, delta) for prim in prims]
-    ray_hits = jnp.stack([h for h, _ in entries])
-    ts = jnp.where(ray_hits, jnp.stack([t for _, t in entries]), jnp.inf)
+    runs = _runs(prims)
+    ray_hits, ray_ts = _each(runs, lambda q: q.ray_entry(p, delta))
+    ts = jnp.where(ray_hits, ray_ts, jnp.inf)
     k_ray = jnp.argmin(ts)
     hit_ray = _pick(ray_hits, k_ray)
     lam_ray = jnp.where(hit_ray, _pick(ts, k_ray), 1.0)
     entry = p + lam_ray * delta
-    n_ray = _pick(jnp.stack([prim.outward_normal(entry) for prim in prims]), k_ray)
+    n_ray = _pick(_each(runs, lambda q: q.outward_normal(entry)), k_ray)
     hit = jnp.where(inside, jnp.dot(v, n_in) < 0.0, hit_ray)
     lam = jnp.where(inside, 0.0, lam_ray)
     n = jnp.where(inside, n_in, n_ray)

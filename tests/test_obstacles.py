@@ -209,3 +209,140 @@ def test_zero_length_capsule_is_a_sphere_with_finite_gradients():
     pts = jnp.asarray(c + 0.1 * rng.standard_normal((4, 3)))
     g = jax.jit(jax.jacrev(lambda v: ob.project_velocities(pts, v, cap, 0.1)))(jnp.ones((4, 3)))
     assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def _singular_points(name):
+    """(kinks, degenerate): points where the SDF has a kink (edges, rims, corners, ties between
+    faces: the normal follows JAX's conventions there) and points where its gradient is 0/0
+    (centres, axes, the capsule's segment: any unit vector or zero is acceptable)."""
+    prim = PRIMS[name][0]
+    if name == "sphere":
+        c = np.asarray(prim.center)
+        return [c + np.array([0.15, 0.0, 0.0])], [c]
+    if name == "plane":
+        return [np.asarray(prim.point)], []
+    if name == "capsule":
+        a, b = np.asarray(prim.a), np.asarray(prim.b)
+        return [a + np.array([0.0, 0.0, 0.08])], [a, b, 0.5 * (a + b)]
+    if name == "cylinder":
+        c, ax = np.asarray(prim.center), np.asarray(prim.axis)
+        perp = np.cross(ax, [0.0, 1.0, 0.0])
+        perp = perp / np.linalg.norm(perp)
+        r, h = float(prim.radius), float(prim.half_length)
+        kinks = [
+            c + 0.3 * ax,  # on the axis beyond a cap (radial part 0, axial excess > 0)
+            c + h * ax,  # cap centre
+            c + r * perp + h * ax,  # rim
+            c + (h - 0.05) * ax + (r - 0.05) * perp,  # inside, tie between cap and side
+            c + 0.25 * ax + 0.2 * perp,  # outside, beyond the rim
+        ]
+        return kinks, [c, c + 0.1 * ax]
+    c, he, rot = np.asarray(prim.center), np.asarray(prim.half_extents), np.asarray(prim.rotation)
+    local = [
+        he,  # corner
+        [he[0], he[1], 0.0],  # edge
+        [he[0], 0.0, 0.0],  # face centre
+        [0.0, 0.0, 0.3],  # outside over a face, on an axis
+        [he[0] - 0.02, 0.0, he[2] - 0.02],  # inside, tie between two faces
+    ]
+    return [c + rot @ np.asarray(x, float) for x in local], [c]
+
+
+@pytest.mark.parametrize("name", list(PRIMS))
+def test_closed_form_normals_equal_the_autodiff_normal_with_finite_jacobians(name):
+    """Every primitive's closed-form outward normal against safe_normalize(grad sdf) at random
+    points inside and outside and at the kinks (rims, edges, corners, ties between faces); at
+    the degenerate points (centres, axes) a unit or zero vector; the closed form's Jacobian is
+    finite at all of them."""
+    prim = PRIMS[name][0]
+    kinks, degenerate = _singular_points(name)
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(np.concatenate([_center(name) + rng.uniform(-0.4, 0.4, (300, 3)), kinks]))
+    got = np.asarray(jax.vmap(prim.outward_normal)(x))
+    want = np.asarray(jax.vmap(prim.autodiff_normal)(x))
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    special = jnp.asarray(np.array(kinks + degenerate))
+    lengths = np.linalg.norm(np.asarray(jax.vmap(prim.outward_normal)(special)), axis=1)
+    assert np.all((np.abs(lengths - 1.0) < 1e-12) | (lengths == 0.0)), lengths
+    jac = jax.vmap(jax.jacfwd(prim.outward_normal))(special)
+    assert bool(jnp.all(jnp.isfinite(jac)))
+
+
+def test_runs_of_one_primitive_type_match_the_brute_force_union():
+    """Consecutive primitives of one type are evaluated as one batched primitive: Eq. 9 over
+    (cylinder, cylinder, sphere, box, box, plane) equals the brute-force march of their union,
+    and its gradient matches finite differences."""
+    from jax.test_util import check_grads
+
+    cyls = [
+        (
+            ob.Cylinder([0.0, 0.1, 0.0], [0.3, 0.0, 1.0], 0.1, 0.2),
+            ([0.0, 0.1, 0.0], [0.3, 0.0, 1.0], 0.1, 0.2),
+        ),
+        (
+            ob.Cylinder([0.3, -0.2, 0.1], [0.0, 1.0, 0.2], 0.06, 0.15),
+            ([0.3, -0.2, 0.1], [0.0, 1.0, 0.2], 0.06, 0.15),
+        ),
+    ]
+    boxes = [
+        (
+            ob.Box([-0.3, 0.2, 0.0], [0.05, 0.1, 0.08], ROT),
+            ([-0.3, 0.2, 0.0], [0.05, 0.1, 0.08], ROT),
+        ),
+        (
+            ob.Box([0.0, -0.35, 0.2], [0.1, 0.05, 0.05], None),
+            ([0.0, -0.35, 0.2], [0.1, 0.05, 0.05], np.eye(3)),
+        ),
+    ]
+    sph = ob.Sphere([-0.2, -0.2, -0.2], 0.1)
+    plane = ob.Plane([0, 0, -0.35], [0.1, 0.0, 1.0])
+    prims = (cyls[0][0], cyls[1][0], sph, boxes[0][0], boxes[1][0], plane)
+    fs = [
+        *[
+            lambda x, a=a: ref.sdf_cylinder(x, np.array(a[0]), np.array(a[1]), a[2], a[3])
+            for _, a in cyls
+        ],
+        lambda x: ref.sdf_sphere(x, np.array([-0.2, -0.2, -0.2]), 0.1),
+        *[lambda x, a=a: ref.sdf_box(x, np.array(a[0]), np.array(a[1]), a[2]) for _, a in boxes],
+        lambda x: ref.sdf_plane(x, np.array([0, 0, -0.35]), np.array([0.1, 0.0, 1.0])),
+    ]
+    centres = (
+        [np.array(a[0]) for _, a in cyls]
+        + [np.array([-0.2, -0.2, -0.2])]
+        + [np.array(a[0]) for _, a in boxes]
+    )
+
+    def f(x):
+        return ref.union_sdf(x, fs)
+
+    rng = np.random.default_rng(11)
+    pts, vel = [], []
+    while len(pts) < 60:
+        p = rng.uniform(-0.5, 0.5, 3)
+        if f(p) <= 0.01:
+            continue
+        target = centres[len(pts) % len(centres)] + rng.uniform(-0.05, 0.05, 3)
+        pts.append(p)
+        vel.append((target - p) * rng.uniform(0.3, 2.0) / 0.1)
+    pts, vel = np.array(pts), np.array(vel)
+    got = np.asarray(dj.project_onto_obstacles(pts, vel, prims, 0.1))
+    want = np.array([ref.project_point(f, p, v, 0.1) for p, v in zip(pts, vel, strict=True)])
+    np.testing.assert_allclose(got, want, atol=MARCH_TOL * np.abs(vel).max())
+    changed = np.linalg.norm(got - vel, axis=1) > 1e-9
+    assert changed.sum() > 10
+    hit_types = {
+        type(prims[int(np.argmin([fs[k](p + 0.1 * v * 0.999) for k in range(6)]))])
+        for p, v, c in zip(pts, vel, changed, strict=True)
+        if c
+    }
+    assert ob.Cylinder in hit_types and ob.Box in hit_types
+    # Derivatives away from kinks: points and velocities nudged so no entry sits on an edge.
+    sel = jnp.asarray(pts[changed][:8]), jnp.asarray(vel[changed][:8])
+    check_grads(
+        lambda p, v: ob.project_velocities(p, v, prims, 0.1),
+        sel,
+        order=1,
+        modes=["rev"],
+        atol=1e-5,
+        rtol=1e-5,
+    )
