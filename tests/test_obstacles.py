@@ -94,6 +94,22 @@ def test_ray_entry_matches_brute_force_march(name):
     assert checked > 20 and hits > 5 and hits < checked
 
 
+def _aimed_steps(f, centres, seed, inside_every):
+    """60 points outside the solid ``f`` (every ``inside_every``-th may be anywhere; 0: none)
+    with velocities aimed at the centres in turn, reaching them within 0.3-2 steps of 0.1 s."""
+    rng = np.random.default_rng(seed)
+    pts, vel = [], []
+    while len(pts) < 60:
+        p = rng.uniform(-0.5, 0.5, 3)
+        anywhere = inside_every and len(pts) % inside_every == 0
+        if f(p) <= 0.01 and not anywhere:
+            continue
+        target = centres[len(pts) % len(centres)] + rng.uniform(-0.05, 0.05, 3)
+        pts.append(p)
+        vel.append((target - p) * rng.uniform(0.3, 2.0) / 0.1)
+    return np.array(pts), np.array(vel)
+
+
 def test_project_onto_obstacles_matches_brute_force_union():
     prims = [PRIMS[k][0] for k in PRIMS]
     fs = [PRIMS[k][1] for k in PRIMS]
@@ -102,16 +118,7 @@ def test_project_onto_obstacles_matches_brute_force_union():
     def f(x):
         return ref.union_sdf(x, fs)
 
-    rng = np.random.default_rng(2)
-    pts, vel = [], []
-    while len(pts) < 60:
-        p = rng.uniform(-0.5, 0.5, 3)
-        if f(p) <= 0.01 and len(pts) % 5:
-            continue
-        target = _center(list(PRIMS)[len(pts) % 5]) + rng.uniform(-0.05, 0.05, 3)
-        pts.append(p)
-        vel.append((target - p) * rng.uniform(0.3, 2.0) / 0.1)
-    pts, vel = np.array(pts), np.array(vel)
+    pts, vel = _aimed_steps(f, [_center(k) for k in PRIMS], seed=2, inside_every=5)
     got = np.asarray(dj.project_onto_obstacles(pts, vel, obs, 0.1))
     want = np.array([ref.project_point(f, p, v, 0.1) for p, v in zip(pts, vel, strict=True)])
     np.testing.assert_allclose(got, want, atol=MARCH_TOL * np.abs(vel).max())
@@ -315,16 +322,7 @@ def test_runs_of_one_primitive_type_match_the_brute_force_union():
     def f(x):
         return ref.union_sdf(x, fs)
 
-    rng = np.random.default_rng(11)
-    pts, vel = [], []
-    while len(pts) < 60:
-        p = rng.uniform(-0.5, 0.5, 3)
-        if f(p) <= 0.01:
-            continue
-        target = centres[len(pts) % len(centres)] + rng.uniform(-0.05, 0.05, 3)
-        pts.append(p)
-        vel.append((target - p) * rng.uniform(0.3, 2.0) / 0.1)
-    pts, vel = np.array(pts), np.array(vel)
+    pts, vel = _aimed_steps(f, centres, seed=11, inside_every=0)
     got = np.asarray(dj.project_onto_obstacles(pts, vel, prims, 0.1))
     want = np.array([ref.project_point(f, p, v, 0.1) for p, v in zip(pts, vel, strict=True)])
     np.testing.assert_allclose(got, want, atol=MARCH_TOL * np.abs(vel).max())
