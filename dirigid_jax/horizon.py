@@ -55,7 +55,7 @@ from dirigid_jax.options import VelocityBound
 from dirigid_jax.projection import LOOP_PROJECTOR, project_in_jit
 from dirigid_jax.results import Status
 from dirigid_jax.sampling import sample_feasible
-from dirigid_jax.tasks import DIRECT, FIXED, field_grid, trilinear_corners
+from dirigid_jax.tasks import CORNERS, DIRECT, FIXED, corner_weight, field_grid, trilinear_cell
 
 __all__ = [
     "HorizonController",
@@ -177,10 +177,25 @@ def field_values(
 ) -> Float[Array, " M"]:
     """Trilinear interpolation of field ``cover[m]`` at ``x[m]`` for each m (differentiable in
     ``x``; outside the grid the nearest face's value), in the dtype of ``x``. Agrees with
-    :func:`dirigid_jax.tasks.trilinear` entry by entry."""
+    :func:`dirigid_jax.tasks.trilinear` entry by entry (the same corners, weights and sum).
+
+    The eight corners of a cell come from one gather of its 2 x 2 x 2 window (the lowest corner
+    is at most n - 2 on every axis, so the window is always inside the grid): on a large grid
+    the cost is memory latency, and eight separate gathers fetched each cell eight times."""
+    i0, f = trilinear_cell(grid.shape[1:], origin, step, x)
+    start = jnp.concatenate([cover[:, None].astype(jnp.int32), i0], axis=1)  # (M, 4)
+    window = jax.lax.gather(
+        grid,
+        start,
+        jax.lax.GatherDimensionNumbers(
+            offset_dims=(1, 2, 3), collapsed_slice_dims=(0,), start_index_map=(0, 1, 2, 3)
+        ),
+        slice_sizes=(1, 2, 2, 2),
+        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )  # (M, 2, 2, 2)
     out = jnp.zeros(x.shape[0], dtype=x.dtype)
-    for i, w in trilinear_corners(grid.shape[1:], origin, step, x):
-        out = out + w * grid[cover, i[:, 0], i[:, 1], i[:, 2]].astype(x.dtype)
+    for d in CORNERS:
+        out = out + corner_weight(f, d) * window[:, d[0], d[1], d[2]].astype(x.dtype)
     return out
 
 
@@ -242,6 +257,16 @@ def tracking_cost(points: Any, desired: Any, weights: Any = None) -> TaskCost:
     )
 
 
+def _nearest_k(d: np.ndarray, k: int) -> np.ndarray:
+    """Per row of ``d`` the indices of its ``k`` smallest entries, nearest first (a partial
+    partition, then a sort of those k only: the full argsort of every row took twice as long)."""
+    if k >= d.shape[1]:
+        return np.argsort(d, axis=1, kind="stable")
+    idx = np.argpartition(d, k - 1, axis=1)[:, :k]
+    order = np.argsort(np.take_along_axis(d, idx, axis=1), axis=1, kind="stable")
+    return np.take_along_axis(idx, order, axis=1)
+
+
 def make_task_cost(
     task: Any, points: Any, candidates: int = 4, temperature: float = 0.01, grid: Any = None
 ) -> TaskCost:
@@ -258,7 +283,7 @@ def make_task_cost(
     if s.correspondence == FIXED:
         cand = np.arange(num_c)[:, None]
     else:
-        cand = np.argsort(task.correspondence_distances(p), axis=1)[:, :k]
+        cand = _nearest_k(task.correspondence_distances(p), k)
     use_field = s.correspondence != DIRECT
     if use_field:
         g = field_grid(task, fill="extend") if grid is None else grid
@@ -329,17 +354,17 @@ def feasible_twist(
     dtype = u.dtype
     radius = jnp.asarray(s.radius, dtype)
     prims = as_primitives(spec.gripper_obstacles)
-    out = []
-    for g in range(u.shape[0]):
-        if prims:
-            dist, normal = distance_and_normal(prims, gripper_pos[g])
-            a = jnp.concatenate([-normal.astype(dtype), jnp.zeros(3, dtype)])
-            b = ((dist - s.l_c) / h).astype(dtype)
-        else:
-            a = jnp.zeros(6, dtype)
-            b = jnp.asarray(jnp.inf, dtype)
-        out.append(_ball_halfspace(u[g], radius, a, b))
-    return jnp.stack(out)
+    if not prims:
+        return jax.vmap(lambda x: _ball_halfspace(x, radius, jnp.zeros(6, dtype), jnp.inf))(u)
+
+    def one(x: Array, pos: Array) -> Array:
+        dist, normal = distance_and_normal(prims, pos)
+        a = jnp.concatenate([-normal.astype(dtype), jnp.zeros(3, dtype)])
+        b = ((dist - s.l_c) / h).astype(dtype)
+        return _ball_halfspace(x, radius, a, b)
+
+    # One vmap over the grippers (not a Python loop): half the operations in the rollout's loop.
+    return jax.vmap(one)(u, gripper_pos)
 
 
 @pytree_dataclass

@@ -65,6 +65,18 @@ SQRT2 = float(np.sqrt(2.0))
 FIELD_VERSION = "1"
 
 
+def _pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) Euclidean distances between rows of two (n, 3) arrays: the same values
+    as ``np.linalg.norm(a[:, None] - b[None], axis=-1)`` to the last bit (the same sum order),
+    in half the time (no (n, m, 3) temporary and no reduction over its short last axis)."""
+    d = a[:, None, 0] - b[None, :, 0]
+    sq = d * d
+    for k in (1, 2):
+        d = a[:, None, k] - b[None, :, k]
+        sq += d * d
+    return np.sqrt(sq)
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """A coverage task in real units (see the module docstring for the definitions).
@@ -314,7 +326,7 @@ class Task:
         straight-line within sqrt(2) grid steps."""
         p = np.asarray(points, dtype=float)
         s = self.spec
-        euclid = np.linalg.norm(s.cover[:, None, :] - p[None, :, :], axis=-1)  # (C, P)
+        euclid = _pairwise_distances(s.cover, p)  # (C, P)
         if s.correspondence == DIRECT:
             return euclid
         cells, link = self.graph.nearest(p)
@@ -395,27 +407,41 @@ def field_grid(task: Task, fill: float | str | None = None) -> np.ndarray:
     return out.reshape(dist.shape[0], *g.shape)
 
 
+def trilinear_cell(shape: tuple[int, ...], origin: Any, step: float, x: Any) -> tuple[Any, Any]:
+    """The trilinear cell of each query ``x`` (..., 3) on a grid of ``shape`` (nx, ny, nz): its
+    lowest corner's integer indices (..., 3), always in [0, n - 2], and the fractions (..., 3)
+    in [0, 1] along each axis. Queries outside the grid are clamped to its nearest face."""
+    x = jnp.asarray(x)
+    u = (x - jnp.broadcast_to(origin, x.shape)) / step  # explicit: no implicit rank promotion
+    hi = jnp.broadcast_to((jnp.asarray(shape) - 1).astype(u.dtype) - 1e-6, u.shape)
+    u = jnp.clip(u, 0.0, hi)
+    i0 = jnp.floor(u).astype(jnp.int32)
+    return i0, u - i0
+
+
+CORNERS = tuple(itertools.product((0, 1), repeat=3))
+
+
+def corner_weight(f: Any, d: tuple[int, int, int]) -> Any:
+    """The trilinear weight of corner offset ``d`` for fractions ``f`` (..., 3)."""
+    return (
+        (f[..., 0] if d[0] else 1 - f[..., 0])
+        * (f[..., 1] if d[1] else 1 - f[..., 1])
+        * (f[..., 2] if d[2] else 1 - f[..., 2])
+    )
+
+
 def trilinear_corners(
     shape: tuple[int, ...], origin: Any, step: float, x: Any
 ) -> list[tuple[Any, Any]]:
     """The eight ``(index, weight)`` corners of the trilinear cell of each query ``x`` (..., 3)
     on a grid of ``shape`` (nx, ny, nz): integer indices (..., 3) and weights (...,) that sum to
     1. Queries outside the grid are clamped to its nearest face."""
-    x = jnp.asarray(x)
-    u = (x - jnp.broadcast_to(origin, x.shape)) / step  # explicit: no implicit rank promotion
-    hi = jnp.broadcast_to((jnp.asarray(shape) - 1).astype(u.dtype) - 1e-6, u.shape)
-    u = jnp.clip(u, 0.0, hi)
-    i0 = jnp.floor(u).astype(jnp.int32)
-    f = u - i0
-    corners = []
-    for d in itertools.product((0, 1), repeat=3):
-        w = (
-            (f[..., 0] if d[0] else 1 - f[..., 0])
-            * (f[..., 1] if d[1] else 1 - f[..., 1])
-            * (f[..., 2] if d[2] else 1 - f[..., 2])
-        )
-        corners.append((i0 + jnp.broadcast_to(jnp.asarray(d, dtype=jnp.int32), i0.shape), w))
-    return corners
+    i0, f = trilinear_cell(shape, origin, step, x)
+    return [
+        (i0 + jnp.broadcast_to(jnp.asarray(d, dtype=jnp.int32), i0.shape), corner_weight(f, d))
+        for d in CORNERS
+    ]
 
 
 def trilinear(

@@ -198,3 +198,28 @@ def test_log_round_trip_and_missing_arrays(tmp_path):
     bad.arrays["gamma"] = np.ones(7)
     with pytest.raises(ValueError, match="gamma"):
         save_log(tmp_path / "bad.npz", bad)
+
+
+def test_pairwise_distances_equal_numpy_norm_to_the_last_bit():
+    from dirigid_jax.tasks import _pairwise_distances
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(41, 3)) * 0.3
+    b = np.concatenate([rng.normal(size=(57, 3)), a[:5]])  # coincident rows too
+    expected = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    got = _pairwise_distances(a, b)
+    assert got.shape == (41, 62)
+    assert np.array_equal(got, expected)
+
+
+def test_nearest_k_equals_the_first_k_of_a_full_sort():
+    from dirigid_jax.horizon import _nearest_k
+
+    rng = np.random.default_rng(4)
+    d = rng.uniform(size=(30, 200))
+    for k in (1, 4, 199, 200, 250):
+        got = _nearest_k(d, k)
+        assert np.array_equal(got, np.argsort(d, axis=1, kind="stable")[:, :k])
+    tied = np.round(d * 5) / 5  # many exact ties: the k smallest values, nearest first
+    got = _nearest_k(tied, 6)
+    assert np.array_equal(np.take_along_axis(tied, got, 1), np.sort(tied, axis=1)[:, :6])
