@@ -10,6 +10,7 @@ values (:func:`is_concrete`); inside a traced function it steps aside.
 from __future__ import annotations
 
 import dataclasses
+import operator
 from typing import Any, TypeVar, dataclass_transform
 
 import jax
@@ -23,6 +24,16 @@ T = TypeVar("T")
 def static_field(**kwargs: Any) -> Any:
     """A dataclass field stored in the pytree's aux data (hashable, compared by jit)."""
     return dataclasses.field(metadata={"static": True}, **kwargs)
+
+
+def _getter(names: tuple[str, ...]) -> Any:
+    """A function returning the tuple of the named attributes of its argument."""
+    if len(names) > 1:
+        return operator.attrgetter(*names)
+    if len(names) == 1:
+        one = operator.attrgetter(names[0])
+        return lambda x: (one(x),)
+    return lambda x: ()
 
 
 @dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, static_field))
@@ -39,8 +50,12 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
             getattr(x, n) for n in meta
         )
 
-    def flatten(x: Any) -> tuple[list[Any], tuple[Any, ...]]:
-        return [getattr(x, n) for n in data], tuple(getattr(x, n) for n in meta)
+    # attrgetter reads all fields in C: every jitted call flattens its arguments, and for the
+    # small objects of a single prediction that flattening was a tenth of the call.
+    get_data, get_meta = _getter(data), _getter(meta)
+
+    def flatten(x: Any) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+        return get_data(x), get_meta(x)
 
     def unflatten(aux: tuple[Any, ...], children: Any) -> Any:
         obj = object.__new__(dc)

@@ -334,6 +334,13 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
 def _twist(name: str, twist: Any, num_grippers: int, batch: bool = False) -> Any:
     """Shape check (always) and reshape (6G,) -> (G, 6); values are checked by the caller."""
     lead = 1 if batch else 0
+    if (
+        not batch
+        and isinstance(twist, jax.Array)
+        and twist.shape == (num_grippers, 6)
+        and twist.dtype.kind == "f"
+    ):
+        return twist  # the common case, checked without building the messages below
     if twist is None or isinstance(twist, (str, bytes)):
         raise ValueError(f"{name}: expected an array of twists, got {twist!r}")
     t = twist if hasattr(twist, "shape") and hasattr(twist, "dtype") else np.asarray(twist)
