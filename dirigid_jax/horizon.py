@@ -443,6 +443,18 @@ def plan_cost(
 ) -> Float[Array, ""]:
     """The horizon objective of a raw plan (module docstring), in metres. ``pairs`` (K, 2)
     restricts the stretching penalty to those pairs (:func:`watched_pairs`); None: all pairs."""
+    return _plan_cost_and_final_task(spec, settings, tc, state, raw_plan, pairs)[0]
+
+
+def _plan_cost_and_final_task(
+    spec: NewControllerSpec,
+    settings: HorizonSettings,
+    tc: TaskCost,
+    state: ObjectState,
+    raw_plan: Float[Array, "H G 6"],
+    pairs: Int[Array, "K 2"] | None,
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """:func:`plan_cost` and, beside it, the task cost after the last plan step."""
     h = settings.substeps * spec.settings.dt
     ro = rollout(spec, state, raw_plan, h)
     horizon = raw_plan.shape[0]
@@ -462,7 +474,8 @@ def plan_cost(
     else:
         stretch = jnp.zeros(horizon, dtype)
     effort = settings.effort_weight * jnp.sum(ro.twist**2, axis=(1, 2))
-    return jnp.sum(w * task) + jnp.sum(stretch) / horizon + jnp.sum(effort) / horizon
+    total = jnp.sum(w * task) + jnp.sum(stretch) / horizon + jnp.sum(effort) / horizon
+    return total, task[-1]
 
 
 @pytree_dataclass
@@ -512,8 +525,8 @@ def plan(
         else None
     )
 
-    def f(x: Array) -> Array:
-        return plan_cost(spec, settings, tc, state, x, pairs)
+    def f(x: Array) -> tuple[Array, Array]:
+        return _plan_cost_and_final_task(spec, settings, tc, state, x, pairs)
 
     seeds = [jnp.zeros_like(warm), warm]
     if settings.num_samples:
@@ -522,25 +535,28 @@ def plan(
         seeds_arr = jnp.concatenate([jnp.stack(seeds), const.astype(dtype)])
     else:
         seeds_arr = jnp.stack(seeds)
-    costs = jax.vmap(f)(seeds_arr)
+    costs, finals = jax.vmap(f)(seeds_arr)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     best = jnp.argmin(costs)
     x0 = seeds_arr[best]
     opt = optax.adam(settings.learning_rate)
 
+    # The best plan evaluated so far is carried with its cost and its final task cost (the
+    # prediction reported in the info), so no extra rollout is needed after the loop.
     def body(carry: Any, _: Any) -> Any:
-        x, st, bx, bf = carry
-        val, g = jax.value_and_grad(f)(x)
+        x, st, bx, bf, bt = carry
+        (val, fin), g = jax.value_and_grad(f, has_aux=True)(x)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         better = val < bf
         bx = jnp.where(better, x, bx)
         bf = jnp.where(better, val, bf)
+        bt = jnp.where(better, fin, bt)
         upd, st = opt.update(g, st, x)
-        return (optax.apply_updates(x, upd), st, bx, bf), val
+        return (optax.apply_updates(x, upd), st, bx, bf, bt), val
 
-    init = (x0, opt.init(x0), x0, costs[best])
-    (x_last, _, bx, bf), _ = jax.lax.scan(body, init, None, length=settings.iterations)
-    f_last = f(x_last)
+    init = (x0, opt.init(x0), x0, costs[best], finals[best])
+    (x_last, _, bx, bf, bt), _ = jax.lax.scan(body, init, None, length=settings.iterations)
+    f_last, t_last = f(x_last)
     use_last = f_last < bf
     x_best = jnp.where(use_last, x_last, bx)
     f_best = jnp.where(use_last, f_last, bf)
@@ -549,7 +565,6 @@ def plan(
     res = project_in_jit(first.reshape(-1), c, spec.backend, LOOP_PROJECTOR)
     ok = (res.status == Status.SOLVED) | (res.status == Status.FALLBACK)
     cmd = jnp.where(ok, res.x, 0.0).reshape(num_g, 6)
-    ro = rollout(spec, state, x_best, h)
     info = HorizonInfo(
         cost_start=costs[best],
         cost_end=f_best,
@@ -557,7 +572,7 @@ def plan(
         status=res.status,
         max_violation=max_violation(cmd.reshape(-1), c),
         stretching_active=c.cone_active,
-        predicted_task_cost=task_cost(tc, ro.points[-1], h * horizon),
+        predicted_task_cost=jnp.where(use_last, t_last, bt),
         iterations=settings.iterations,
     )
     return cmd, x_best, info
