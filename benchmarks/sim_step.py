@@ -4,7 +4,10 @@
 
 Every scene, free grippers and iiwa-style arms, C MuJoCo with elastic flexes (the 0.3 x 0.5 m
 cloths at the paper's 30 x 50), each at rest (zero twist: a hanging cloth) and moving (a gentle
-twist). With ``--mjx-batch N`` also the MJX capsule-chain rope (29 links): N copies stepped
+twist). The cases are timed in ``--rounds`` round-robin passes (every case once per pass, each
+from its settled start), and the JSON gives the median over the passes of each pass's median,
+with every pass's figure beside it: one pass catches the shared machine's slow moments. With
+``--mjx-batch N`` also the MJX capsule-chain rope (29 links): N copies stepped
 together, against C MuJoCo stepping the same chain one copy at a time. The paper's Bullet
 figures (0.686 ms rope, 19.29 ms cloth of 1500 nodes) sit alongside, with our ratio to them.
 """
@@ -37,9 +40,8 @@ def _median_ms(scene, twist_fn, steps: int) -> float:  # type: ignore[no-untyped
     return float(np.median(times) * 1e3)
 
 
-def time_scene(name: str, arms: bool, steps: int) -> dict:
-    scene = make_scene(name, arms=arms)
-    scene.reset()
+def time_scene(scene, steps: int) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Median ms per control step of one pass: at rest (zero twist), then moving (a gentle one)."""
     g = scene.num_grippers
 
     def gentle(k: int) -> np.ndarray:
@@ -48,19 +50,27 @@ def time_scene(name: str, arms: bool, steps: int) -> dict:
         t[:, 5] = 0.2 * np.sin(0.01 * k)
         return t
 
+    scene.reset()
     still = _median_ms(scene, lambda k: np.zeros((g, 6)), steps)
     scene.reset()
     moving = _median_ms(scene, gentle, steps)
+    return still, moving
+
+
+def case_row(name: str, arms: bool, scene, rest: list, moving: list) -> dict:  # type: ignore[no-untyped-def]
     bullet = PAPER_BULLET_MS["rope"] if scene.is_rope else PAPER_BULLET_MS["cloth_1500_nodes"]
+    move = float(np.median(moving))
     return {
         "scene": name,
         "arms": arms,
         "points": scene.num_points,
         "physics_steps_per_control_step": scene.substeps,
-        "ms_per_control_step_at_rest": still,
-        "ms_per_control_step_moving": moving,
+        "ms_per_control_step_at_rest": float(np.median(rest)),
+        "ms_per_control_step_moving": move,
+        "at_rest_per_pass": rest,
+        "moving_per_pass": moving,
         "paper_bullet_ms": bullet,
-        "ratio_to_bullet_moving": moving / bullet,
+        "ratio_to_bullet_moving": move / bullet,
     }
 
 
@@ -102,22 +112,34 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--mjx-batch", type=int, default=0)
+    ap.add_argument("--rounds", type=int, default=3, help="round-robin passes (default 3)")
     ap.add_argument("--no-flex", action="store_true", help="skip the flex scenes (MJX only)")
     args = ap.parse_args(argv)
     steps = 20 if args.quick else 100
+    rounds = 1 if args.quick else args.rounds
     cases = []
     if not args.no_flex:
-        for name in SCENE_NAMES:
-            for arms in (False, True):
-                row = time_scene(name, arms, steps)
-                cases.append(row)
-                print(
-                    f"{name:30s} arms={arms!s:5s} P={row['points']:4d} "
-                    f"at rest {row['ms_per_control_step_at_rest']:7.2f} ms, moving "
-                    f"{row['ms_per_control_step_moving']:7.2f} ms / control step "
-                    f"({row['ratio_to_bullet_moving']:.2f}x the paper's Bullet)",
-                    flush=True,
-                )
+        keys = [(name, arms) for name in SCENE_NAMES for arms in (False, True)]
+        scenes = {k: make_scene(k[0], arms=k[1]) for k in keys}
+        rest: dict = {k: [] for k in keys}
+        moving: dict = {k: [] for k in keys}
+        for r in range(rounds):
+            for k in keys:
+                a, b = time_scene(scenes[k], steps)
+                rest[k].append(a)
+                moving[k].append(b)
+            print(f"pass {r + 1} of {rounds} done", flush=True)
+        for k in keys:
+            row = case_row(k[0], k[1], scenes[k], rest[k], moving[k])
+            cases.append(row)
+            print(
+                f"{k[0]:30s} arms={k[1]!s:5s} P={row['points']:4d} "
+                f"at rest {row['ms_per_control_step_at_rest']:7.2f} ms, moving "
+                f"{row['ms_per_control_step_moving']:7.2f} ms / control step "
+                f"(passes {' '.join(f'{x:.2f}' for x in moving[k])}; "
+                f"{row['ratio_to_bullet_moving']:.2f}x the paper's Bullet)",
+                flush=True,
+            )
     payload = {
         "benchmark": "sim_step",
         "machine": _timing.machine(),
