@@ -191,7 +191,7 @@ def field_values(
             offset_dims=(1, 2, 3), collapsed_slice_dims=(0,), start_index_map=(0, 1, 2, 3)
         ),
         slice_sizes=(1, 2, 2, 2),
-        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+        mode=jax.lax.GatherScatterMode.CLIP,  # in bounds already; clip guards a grid axis < 2
     )  # (M, 2, 2, 2)
     out = jnp.zeros(x.shape[0], dtype=x.dtype)
     for d in CORNERS:
