@@ -115,6 +115,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="round-robin passes (default 3)")
     ap.add_argument("--no-flex", action="store_true", help="skip the flex scenes (MJX only)")
     args = ap.parse_args(argv)
+    if args.rounds < 1:
+        ap.error(f"argument --rounds: expected at least 1 pass, got {args.rounds}")
     steps = 20 if args.quick else 100
     rounds = 1 if args.quick else args.rounds
     cases = []
