@@ -10,7 +10,8 @@ of making the same prediction are sampled round-robin, every call blocked on its
 - ``bare``: the same jitted function with every argument passed explicitly (``dt`` a Python float);
 - ``flag_unread``: the same core compiled with the finiteness flag as a second output, only the
   velocities waited for;
-- ``flag_read``: as ``flag_unread``, and the flag read back to the host (``bool``);
+- ``flag_read``: as ``flag_unread``, and the flag read back to the host (its transfer started at
+  once, then waited for, as :func:`dirigid_jax.predict` does);
 - ``validated``: :func:`dirigid_jax.predict` with a JAX-array twist (shape checks + the flag);
 - ``validated_numpy``: :func:`dirigid_jax.predict` with a NumPy twist (checked on the host, then
   transferred).
@@ -77,7 +78,8 @@ def main(argv=None) -> int:
 
         def flag_read():  # type: ignore[no-untyped-def]
             out, ok = flagged(params, obj, state, tw, None, dt)
-            if not ok.item():
+            ok.copy_to_host_async()  # the read as the library does it
+            if not np.asarray(ok):
                 raise ValueError("twist")
             return out
 

@@ -326,7 +326,12 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return plain(params, obj, state, t, *rest)
     out, ok = checked(params, obj, state, t, *rest)
-    if not isinstance(ok, jax.core.Tracer) and not ok.item():  # item(): a cheaper read than bool
+    if isinstance(ok, jax.core.Tracer):
+        return out
+    # One device-to-host read of the flag, started at once and then waited for (on the H100
+    # this read is most of the validated call's overhead; started early it costs less).
+    ok.copy_to_host_async()
+    if not np.asarray(ok):
         raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return out
 
