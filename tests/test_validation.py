@@ -56,6 +56,32 @@ def test_directional_jacobian_rejects(rope, over, match):
         dj.directional_rigidity_jacobian(**_args(rope, **over))
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_jax_twist_is_rejected_after_the_compiled_call(rope, bad):
+    """A JAX-array twist is checked inside the compiled call and its flag read back on the host:
+    NaN or inf raises for predict and batch_predict; a finite one gives the NumPy twist's answer;
+    under an outer jit the check steps aside (nothing to read)."""
+    import jax
+
+    pts, rest, grasp, pos, rot = rope
+    obj = dj.DeformableObject.create(rest, grasp)
+    state = dj.ObjectState.create(pts, pos, rot)
+    params = dj.DirectionalRigidity()
+    tw = np.full((2, 6), 0.01)
+    tw_bad = tw.copy()
+    tw_bad[1, 4] = bad
+    with pytest.raises(ValueError, match="twist: expected finite"):
+        dj.predict(params, obj, state, jnp.asarray(tw_bad))
+    with pytest.raises(ValueError, match="twists: expected finite"):
+        dj.batch_predict(params, obj, state, jnp.asarray(np.stack([tw, tw_bad])))
+    np.testing.assert_array_equal(
+        np.asarray(dj.predict(params, obj, state, jnp.asarray(tw))),
+        np.asarray(dj.predict(params, obj, state, tw)),
+    )
+    traced = jax.jit(lambda t: dj.predict(params, obj, state, t))(jnp.asarray(tw_bad))
+    assert not np.all(np.isfinite(np.asarray(traced)))
+
+
 def test_diminishing_and_others_reject(rope):
     pts, rest, grasp, pos, rot = rope
     with pytest.raises(ValueError, match="k_trans"):
