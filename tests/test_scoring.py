@@ -186,3 +186,25 @@ def test_bad_input():
         score(problem, np.zeros((4, 2, 6)), chunk=0)
     with pytest.raises(ValueError, match="num_refine"):
         SamplingSettings(num_samples=4, num_refine=9)
+
+
+def test_non_finite_jax_candidates_are_infeasible_and_never_best():
+    """JAX-array candidates are not read back for a value check: a NaN or inf candidate comes
+    out infeasible and is never chosen, the others are scored as without it."""
+    rng = np.random.default_rng(11)
+    ctrl, state, desired, weights = _rope_problem(rng, obstacles=False)
+    problem = make_problem(ctrl.spec, state, desired, weights)
+    # Inside the balls and the (active) cones: every clean candidate is feasible.
+    x = sample_feasible(jax.random.PRNGKey(0), problem.constraints, 12)
+    cands = np.asarray(x).reshape(12, 2, 6)
+    clean = score(problem, jnp.asarray(cands))
+    assert bool(np.all(np.asarray(clean.feasible)))
+    best = int(clean.best)
+    bad = cands.copy()
+    bad[best, 0, 0] = np.nan
+    bad[(best + 1) % 12, 1, 4] = np.inf
+    s = score(problem, jnp.asarray(bad))
+    assert not bool(s.feasible[best]) and not bool(s.feasible[(best + 1) % 12])
+    assert int(s.best) not in (best, (best + 1) % 12) and np.isfinite(float(s.best_objective))
+    keep = np.setdiff1d(np.arange(12), [best, (best + 1) % 12])
+    np.testing.assert_array_equal(np.asarray(s.objective)[keep], np.asarray(clean.objective)[keep])
