@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -61,8 +62,6 @@ def test_non_finite_jax_twist_is_rejected_after_the_compiled_call(rope, bad):
     """A JAX-array twist is checked inside the compiled call and its flag read back on the host:
     NaN or inf raises for predict and batch_predict; a finite one gives the NumPy twist's answer;
     under an outer jit the check steps aside (nothing to read)."""
-    import jax
-
     pts, rest, grasp, pos, rot = rope
     obj = dj.DeformableObject.create(rest, grasp)
     state = dj.ObjectState.create(pts, pos, rot)
