@@ -56,7 +56,7 @@ def round_robin(fns: dict, repeats: int, inner: int = 5) -> dict[str, np.ndarray
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0].replace("``", ""))
     ap.add_argument("--out", required=True, help="output JSON")
     ap.add_argument("--quick", action="store_true", help="fewer repeats (smoke run)")
     args = ap.parse_args(argv)

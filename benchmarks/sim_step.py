@@ -109,9 +109,13 @@ def time_mjx(batch: int, steps: int) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--mjx-batch", type=int, default=0)
+    ap.add_argument("--out", required=True, help="output JSON")
+    ap.add_argument(
+        "--quick", action="store_true", help="20 steps per case and one pass (smoke run)"
+    )
+    ap.add_argument(
+        "--mjx-batch", type=int, default=0, help="also the MJX rope, N copies stepped together"
+    )
     ap.add_argument("--rounds", type=int, default=3, help="round-robin passes (default 3)")
     ap.add_argument("--no-flex", action="store_true", help="skip the flex scenes (MJX only)")
     args = ap.parse_args(argv)
