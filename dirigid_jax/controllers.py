@@ -31,7 +31,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from dirigid_jax import _checks
-from dirigid_jax._math import cast_floats, safe_norm, safe_normalize
+from dirigid_jax._math import cast_floats, safe_norm, safe_normalize, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import (
     ConstraintSet,
@@ -111,12 +111,14 @@ def controller_objective(
 
     Pure and differentiable in every argument (twist, state, desired motion, weights, the
     model parameters in ``spec.params``): the documented entry point for gradients of the
-    controller's objective. ``twist`` may be (G, 6) or (6G,); ``weights`` None means ones.
+    controller's objective. At e = 0 its gradient is 0 (a subgradient of the norm there).
+    ``twist`` may be (G, 6) or (6G,); ``weights`` None means ones.
     """
     x = jnp.reshape(twist, (-1,))
     if weights is None:
         weights = jnp.ones(state.points.shape[0], state.points.dtype)
-    return jnp.sqrt(jnp.maximum(_objective2(spec, state, desired, weights, x), 0.0))
+    # safe_sqrt: at e = 0 (a kink of the norm) the gradient is the subgradient 0, not NaN.
+    return safe_sqrt(_objective2(spec, state, desired, weights, x))
 
 
 def _objective2(

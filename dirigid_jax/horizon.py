@@ -44,7 +44,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from dirigid_jax import _checks
-from dirigid_jax._math import cast_floats, safe_norm
+from dirigid_jax._math import cast_floats, safe_norm, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import build_constraints, max_violation
 from dirigid_jax.controllers import NewController, NewControllerSpec
@@ -339,7 +339,9 @@ def _ball_halfspace(x: Array, radius: Array, a: Array, b: Array) -> Array:
     bb = jnp.clip(b, -radius, radius)
     perp = x - s * a_hat
     n_p = safe_norm(perp)
-    ring = jnp.sqrt(jnp.maximum(radius**2 - bb**2, 0.0))
+    # safe_sqrt, not sqrt(max(., 0)): with b >= r the argument is 0 up to rounding, and sqrt's
+    # infinite derivative there would turn this (then unselected) branch's zero cotangent into NaN.
+    ring = safe_sqrt(radius**2 - bb**2)
     unit = jnp.where(n_p > 1e-12, perp / jnp.where(n_p > 1e-12, n_p, 1.0), 0.0)
     y_both = bb * a_hat + ring * unit
     return jnp.where(ok_half, y_half, jnp.where(ok_ball, y_ball, y_both))
@@ -482,7 +484,9 @@ def _plan_cost_and_final_task(
 class HorizonInfo:
     """What one replanning call did: costs of the seed chosen and the optimised plan, the
     executed command's projection status and constraint violation, the seed index (0: zero
-    plan, 1: warm start, 2..: samples) and the predicted task cost after H steps."""
+    plan, 1: warm start, 2..: samples), the predicted task cost after H steps and how many Adam
+    iterations met a non-finite gradient (its non-finite entries were replaced by 0 for that
+    step; 0 in a healthy call)."""
 
     cost_start: Float[Array, ""]
     cost_end: Float[Array, ""]
@@ -491,6 +495,7 @@ class HorizonInfo:
     max_violation: Float[Array, ""]
     stretching_active: Any
     predicted_task_cost: Float[Array, ""]
+    nonfinite_gradients: Int[Array, ""]
     iterations: int = static_field(default=0)
 
 
@@ -544,18 +549,20 @@ def plan(
     # The best plan evaluated so far is carried with its cost and its final task cost (the
     # prediction reported in the info), so no extra rollout is needed after the loop.
     def body(carry: Any, _: Any) -> Any:
-        x, st, bx, bf, bt = carry
+        x, st, bx, bf, bt, bad = carry
         (val, fin), g = jax.value_and_grad(f, has_aux=True)(x)
-        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        finite = jnp.isfinite(g)
+        bad = bad + (~jnp.all(finite)).astype(jnp.int32)  # counted, reported in the info
+        g = jnp.where(finite, g, 0.0)
         better = val < bf
         bx = jnp.where(better, x, bx)
         bf = jnp.where(better, val, bf)
         bt = jnp.where(better, fin, bt)
         upd, st = opt.update(g, st, x)
-        return (optax.apply_updates(x, upd), st, bx, bf, bt), val
+        return (optax.apply_updates(x, upd), st, bx, bf, bt, bad), val
 
-    init = (x0, opt.init(x0), x0, costs[best], finals[best])
-    (x_last, _, bx, bf, bt), _ = jax.lax.scan(body, init, None, length=settings.iterations)
+    init = (x0, opt.init(x0), x0, costs[best], finals[best], jnp.zeros((), jnp.int32))
+    (x_last, _, bx, bf, bt, bad), _ = jax.lax.scan(body, init, None, length=settings.iterations)
     f_last, t_last = f(x_last)
     use_last = f_last < bf
     x_best = jnp.where(use_last, x_last, bx)
@@ -573,6 +580,7 @@ def plan(
         max_violation=max_violation(cmd.reshape(-1), c),
         stretching_active=c.cone_active,
         predicted_task_cost=jnp.where(use_last, t_last, bt),
+        nonfinite_gradients=bad,
         iterations=settings.iterations,
     )
     return cmd, x_best, info
@@ -675,4 +683,5 @@ class HorizonController:
             "objective_end": float(info.cost_end),
             "iteration_cap": False,
             "stretching_active": bool(info.stretching_active),
+            "nonfinite_gradients": int(info.nonfinite_gradients),
         }

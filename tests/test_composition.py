@@ -129,6 +129,14 @@ def test_controller_gradients_raise_a_clear_error_and_objective_is_differentiabl
     )
     g = jax.grad(lambda d: dj.controller_objective(ctrl.spec, STATE, d, w, TWIST))(DESIRED)
     assert bool(jnp.all(jnp.isfinite(g)))
+    # Singular point: e = 0 (hold still, zero twist), where the norm has a kink. The gradient is
+    # the subgradient 0 there, not NaN (sqrt's infinite derivative at 0 times a zero factor).
+    zero = jnp.zeros((P, 3))
+    for args in ((zero, jnp.zeros((2, 6))), (zero, jnp.zeros((2, 6)).at[0, 0].set(1e-30))):
+        g0 = jax.grad(lambda t, d=args[0]: dj.controller_objective(ctrl.spec, STATE, d, w, t))(
+            args[1]
+        )
+        assert bool(jnp.all(jnp.isfinite(g0))), g0
 
 
 def test_changing_a_controller_returns_a_new_one():

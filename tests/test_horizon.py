@@ -91,6 +91,30 @@ def test_ball_halfspace_projection_equals_cvxpy(seed):
         np.testing.assert_allclose(got, x, atol=1e-15)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_ball_halfspace_gradient_is_finite_where_the_half_space_is_far(dtype):
+    """Singular point: with b >= r the clipped b equals r and the ring radius sqrt(r^2 - b^2)
+    is exactly 0 or a rounding error either side of it; its derivative there must not turn the
+    (unselected) ring branch's zero cotangent into NaN. Swept over radii, because whether
+    r * r - r * r rounds to +0, a tiny positive or a tiny negative depends on r and on the
+    compiler's use of fused multiply-adds."""
+    x = jnp.asarray([0.01, 0.02, -0.01, 0.1, 0.0, 0.0], dtype)
+    a = jnp.asarray([0.0, 0.0, -1.0, 0.0, 0.0, 0.0], dtype)
+
+    @jax.jit
+    def grads(r, b):
+        return jax.grad(
+            lambda x, a, b: jnp.sum(hz._ball_halfspace(x, r, a, b) ** 2), argnums=(0, 1, 2)
+        )(x, a, b)
+
+    for r in np.linspace(0.15, 2.0, 120):  # |x| = 0.103: x lies inside every ball
+        for b in (r, 2.0 * r, 5.0):  # touching the ball's surface, and far beyond it
+            gx, ga, gb = grads(jnp.asarray(r, dtype), jnp.asarray(b, dtype))
+            assert np.all(np.isfinite(gx)) and np.all(np.isfinite(ga)) and np.isfinite(gb), r
+            # Inside the ball and far inside the half-space: the projection is x itself.
+            np.testing.assert_allclose(gx, 2.0 * x, rtol=1e-6)
+
+
 def test_field_values_equal_trilinear():
     rng = np.random.default_rng(1)
     tc = _field_cost(rng, 10)
@@ -186,6 +210,7 @@ def test_plan_command_lies_in_the_feasible_set_and_lowers_the_cost():
         )
         assert float(max_violation(cmd.reshape(-1), c)) <= 1e-7
         assert float(info.cost_end) <= float(info.cost_start) + 1e-15
+        assert int(info.nonfinite_gradients) == 0  # every Adam step had a finite gradient
         assert new_plan.shape == (4, 2, 6)
     assert bool(c.cone_active)
 
@@ -205,4 +230,4 @@ def test_horizon_controller_bad_input():
     with pytest.raises(ValueError, match="desired"):
         h(state, np.zeros((3, 3)))
     cmd, info = h(state, 0.05 * np.ones((12, 3)))
-    assert cmd.shape == (2, 6) and info["status"] in (0, 1)
+    assert cmd.shape == (2, 6) and info["status"] in (0, 1) and info["nonfinite_gradients"] == 0
