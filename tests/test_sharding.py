@@ -49,9 +49,9 @@ SCRIPT = textwrap.dedent(
 
 
 def test_sharded_scoring_and_fitting_equal_unsharded_on_four_host_devices():
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
-    )
+    # Four host devices, on top of the suite's own XLA flags (conftest: the optimisation level).
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = subprocess.run(
         [sys.executable, "-c", SCRIPT],
