@@ -132,10 +132,8 @@ def test_controller_gradients_raise_a_clear_error_and_objective_is_differentiabl
     # Singular point: e = 0 (hold still, zero twist), where the norm has a kink. The gradient is
     # the subgradient 0 there, not NaN (sqrt's infinite derivative at 0 times a zero factor).
     zero = jnp.zeros((P, 3))
-    for args in ((zero, jnp.zeros((2, 6))), (zero, jnp.zeros((2, 6)).at[0, 0].set(1e-30))):
-        g0 = jax.grad(lambda t, d=args[0]: dj.controller_objective(ctrl.spec, STATE, d, w, t))(
-            args[1]
-        )
+    for t0 in (jnp.zeros((2, 6)), jnp.zeros((2, 6)).at[0, 0].set(1e-30)):
+        g0 = jax.grad(lambda t: dj.controller_objective(ctrl.spec, STATE, zero, w, t))(t0)
         assert bool(jnp.all(jnp.isfinite(g0))), g0
 
 
