@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=1.5, help="closed-loop time per run (s)")
     ap.add_argument("--quick", action="store_true", help="0.3 s runs, 15 x 25 cloths")
     args = ap.parse_args(argv)
+    if not args.seconds > 0:
+        ap.error(f"--seconds: expected a positive time in seconds, got {args.seconds}")
     jax.config.update("jax_enable_x64", True)
     from dirigid_jax.experiments.closed_loop import controller_summary
     from dirigid_jax.experiments.common import scene_for, series
