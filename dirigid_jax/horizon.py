@@ -68,6 +68,7 @@ __all__ = [
     "make_task_cost",
     "plan",
     "plan_cost",
+    "resolved_unroll",
     "rollout",
     "so3_exp",
     "task_cost",
@@ -94,6 +95,10 @@ class HorizonSettings:
             pairs, O(P^2) per plan step).
         precision: ``"float32"`` (default: a plan needs no more, and it is 2-3x faster on the
             CPU) or ``"float64"``: the dtype :class:`HorizonController` plans in.
+        unroll: rollout steps per iteration of the compiled loop (``lax.scan``'s ``unroll``;
+            >= 0). 0 (default): chosen by :func:`resolved_unroll` -- the whole horizon on a GPU
+            or TPU, where the rolled loop's per-step launches dominate, 1 on the CPU. Values
+            only change by rounding.
     """
 
     horizon: int = static_field(default=10)
@@ -108,6 +113,7 @@ class HorizonSettings:
     candidates: int = static_field(default=4)
     stretch_pairs: int = static_field(default=256)
     precision: str = static_field(default="float32")
+    unroll: int = static_field(default=0)
 
     def __post_init__(self) -> None:
         if self.precision not in ("float32", "float64"):
@@ -119,6 +125,7 @@ class HorizonSettings:
             ("iterations", 0),
             ("num_samples", 0),
             ("candidates", 1),
+            ("unroll", 0),
         ):
             object.__setattr__(self, name, _checks.integer_setting(name, getattr(self, name), lo))
         for name, strict in (
@@ -379,10 +386,26 @@ class Rollout:
     twist: Float[Array, "H G 6"]
 
 
+def resolved_unroll(settings: HorizonSettings, backend: str | None = None) -> int:
+    """The ``unroll`` a plan compiles with: ``settings.unroll`` if set, else the whole horizon
+    on an accelerator and 1 on the CPU (``backend``: JAX's default backend if None). Measured on
+    an H200 (``benchmarks/horizon_timing.py``): unrolled, 21 ms instead of 39 ms per rope call
+    and 29 instead of 53 ms per cloth call; on the CPU unrolling did not pay."""
+    if settings.unroll:
+        return settings.unroll
+    backend = jax.default_backend() if backend is None else backend
+    return 1 if backend == "cpu" else settings.horizon
+
+
 def rollout(
-    spec: NewControllerSpec, state: ObjectState, raw_plan: Float[Array, "H G 6"], h: Any
+    spec: NewControllerSpec,
+    state: ObjectState,
+    raw_plan: Float[Array, "H G 6"],
+    h: Any,
+    unroll: int = 1,
 ) -> Rollout:
-    """Roll the model forward over the plan (module docstring; pure, vmappable over plans)."""
+    """Roll the model forward over the plan (module docstring; pure, vmappable over plans).
+    ``unroll``: steps per iteration of the compiled loop (values change only by rounding)."""
     dtype = state.points.dtype
     params = cast_floats(spec.params, dtype)
     grasp = spec.obj.grasp
@@ -406,7 +429,7 @@ def rollout(
         return (p_new, x_new, r_new), (p_new, x_new, r_new, q)
 
     start = (state.points, state.gripper_pos, state.gripper_rot)
-    _, (ps, xs, rs, qs) = jax.lax.scan(step, start, raw_plan.astype(dtype))
+    _, (ps, xs, rs, qs) = jax.lax.scan(step, start, raw_plan.astype(dtype), unroll=unroll)
     return Rollout(
         points=jnp.concatenate([state.points[None], ps]),
         gripper_pos=jnp.concatenate([state.gripper_pos[None], xs]),
@@ -458,7 +481,7 @@ def _plan_cost_and_final_task(
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """:func:`plan_cost` and, beside it, the task cost after the last plan step."""
     h = settings.substeps * spec.settings.dt
-    ro = rollout(spec, state, raw_plan, h)
+    ro = rollout(spec, state, raw_plan, h, resolved_unroll(settings))
     horizon = raw_plan.shape[0]
     dtype = state.points.dtype
     w = jnp.arange(1, horizon + 1, dtype=dtype)

@@ -158,6 +158,23 @@ def test_rollout_moves_held_points_rigidly_and_keeps_twists_feasible():
     np.testing.assert_allclose(zero.points[-1], state.points, atol=1e-15)
 
 
+def test_unrolled_rollout_equals_the_rolled_one_and_the_automatic_choice():
+    rng = np.random.default_rng(2)
+    ctrl, state = _rope(rng)
+    raw = jnp.asarray(0.1 * rng.normal(size=(4, 2, 6)))
+    rolled = hz.rollout(ctrl.spec, state, raw, 0.05)
+    for unroll in (2, 4):
+        got = hz.rollout(ctrl.spec, state, raw, 0.05, unroll)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(rolled), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    s = hz.HorizonSettings(horizon=4)
+    assert hz.resolved_unroll(s, "cpu") == 1
+    assert hz.resolved_unroll(s, "gpu") == hz.resolved_unroll(s, "tpu") == 4
+    assert hz.resolved_unroll(hz.HorizonSettings(horizon=4, unroll=2), "gpu") == 2
+    with pytest.raises(ValueError, match="unroll"):
+        hz.HorizonSettings(unroll=-1)
+
+
 @pytest.mark.parametrize("mode", ["field", "tracking"])
 def test_plan_cost_gradient_equals_finite_differences(mode):
     rng = np.random.default_rng(3)

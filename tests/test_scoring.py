@@ -12,7 +12,12 @@ import dirigid_jax as dj
 from dirigid_jax import obstacles as ob
 from dirigid_jax import scoring
 from dirigid_jax.constraints import ConstraintSettings, max_violation, violations
-from dirigid_jax.sampling import SamplingController, SamplingSettings, sample_feasible
+from dirigid_jax.sampling import (
+    SamplingController,
+    SamplingSettings,
+    sample_feasible,
+    sampling_control,
+)
 from dirigid_jax.scoring import make_problem, score
 from tests.helpers import cloth_case, rope_case
 
@@ -166,6 +171,32 @@ def test_sampling_controller_commands_are_feasible_and_reproducible():
         # no worse than the new controller's own command
         e_s = dj.controller_objective(ctrl.spec, state, desired, weights, xa)
         assert float(e_s) <= float(e_new) + 1e-6
+
+
+def test_sampling_controller_pads_the_near_points_without_changing_its_command():
+    """The controller pads the near points with -1 (to MIN_NEAR, then to the largest size it has
+    used) so that a run compiles a few times, not at every change of their number; its commands
+    must equal those of the unpadded call -- with some points near the table, and with none."""
+    rng = np.random.default_rng(8)
+    ctrl, state, desired, weights = _rope_problem(rng, obstacles=False)
+    table = ob.Plane([0, 0, float(np.asarray(state.points)[:, 2].min()) - 0.0005], [0, 0, 1])
+    ctrl = dj.NewController(ctrl.obj, ctrl.pairs, obstacles=(table,), settings=SETTINGS)
+    up = np.array([0.0, 0.0, 0.5])
+    lifted = dj.ObjectState.create(
+        np.asarray(state.points) + up, np.asarray(state.gripper_pos) + up, state.gripper_rot
+    )
+    settings = SamplingSettings(num_samples=32, num_refine=2)
+    controller = SamplingController(ctrl, settings, seed=4)
+    direct = jax.jit(sampling_control, static_argnames=("settings",))
+    key = jax.random.PRNGKey(4)
+    for call, st in enumerate((state, lifted)):
+        near = np.asarray(scoring.near_points(ctrl.spec, st))
+        assert (near.shape[0] > 0) == (call == 0)  # some points near the table, then none
+        x, info = controller(st, desired, weights)
+        d = (jnp.asarray(desired), jnp.asarray(weights))
+        xd, infod = direct(ctrl.spec, st, *d, near, jax.random.fold_in(key, call), settings)
+        np.testing.assert_allclose(x, xd, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(info.objective_end, infod.objective_end, rtol=1e-9)
 
 
 def test_bad_input():
