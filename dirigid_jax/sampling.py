@@ -161,10 +161,11 @@ class SamplingController:
     Each call draws fresh samples (a counter advances the key: repeated runs from the same seed
     give the same commands).
 
-    The points near an obstacle, which the scoring projects (``scoring.near_points``), change
-    in number from call to call, and each new array size compiles the call again (about 10 s on the CPU). The controller therefore pads them with -1 (which
-    changes no value) to at least ``MIN_NEAR`` points and to the largest size it has used: the
-    size only grows, by powers of two, so a run compiles a few times at most.
+    The points near an obstacle, which the scoring projects (``scoring.near_points``, padded to
+    a power of two), change in number from call to call, and each size not seen before compiles
+    the call again (about 10 s on the CPU). The controller therefore pads them with -1 (which
+    changes no value) to at least ``MIN_NEAR`` points (or all points, if fewer): a few sizes at
+    most, each compiled once.
     """
 
     def __init__(
@@ -178,14 +179,12 @@ class SamplingController:
         self.settings = settings or SamplingSettings()
         self._key = jax.random.PRNGKey(_checks.integer_setting("seed", seed, 0))
         self._calls = 0
-        self._near_size = 0
 
     def _padded_near(self, near: np.ndarray) -> np.ndarray:
         spec = self.controller.spec
         if not as_primitives(spec.obstacles):
             return near
-        size = max(near.shape[0], self._near_size, min(spec.obj.num_points, MIN_NEAR))
-        self._near_size = size
+        size = max(near.shape[0], min(spec.obj.num_points, MIN_NEAR))
         return np.concatenate([near, np.full(size - near.shape[0], -1, dtype=np.int32)])
 
     def __call__(

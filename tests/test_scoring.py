@@ -174,9 +174,9 @@ def test_sampling_controller_commands_are_feasible_and_reproducible():
 
 
 def test_sampling_controller_pads_the_near_points_without_changing_its_command():
-    """The controller pads the near points with -1 (to MIN_NEAR, then to the largest size it has
-    used) so that a run compiles a few times, not at every change of their number; its commands
-    must equal those of the unpadded call -- with some points near the table, and with none."""
+    """The controller pads the near points with -1 (to MIN_NEAR or all points) so that a run
+    compiles for a few sizes only; its commands must equal those of the unpadded call -- with
+    some points near the table, and with none."""
     rng = np.random.default_rng(8)
     ctrl, state, desired, weights = _rope_problem(rng, obstacles=False)
     table = ob.Plane([0, 0, float(np.asarray(state.points)[:, 2].min()) - 0.0005], [0, 0, 1])
