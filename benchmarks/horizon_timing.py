@@ -7,7 +7,8 @@ matching the zig path, cloth covering two cylinders), one replanning call -- tas
 the host, seeds scored, Adam iterations through the rollout, the first step projected onto C --
 is timed (median of repeated calls after the compiling first one, blocked on the command), for
 the default settings and variants of one setting each. Planning precision: float32 (the
-default) and float64 for the defaults.
+default) and float64 for the defaults. ``rolled`` keeps the rollout's loop rolled, which the
+default ``unroll`` does on the CPU only (there the two are the same program).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ VARIANTS = {
     "samples_64": {"num_samples": 64},
     "iterations_25": {"iterations": 25},
     "horizon_5": {"horizon": 5},
+    "rolled": {"unroll": 1},  # the rollout's loop rolled (the default unrolls it on a GPU)
 }
 
 
