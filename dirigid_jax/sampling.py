@@ -28,7 +28,6 @@ from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import ConstraintSet, max_violation
 from dirigid_jax.controllers import NewController, _motion, controller_objective
 from dirigid_jax.models import ObjectState, check_state
-from dirigid_jax.obstacles import as_primitives
 from dirigid_jax.optimize import projected_gradient
 from dirigid_jax.projection import FEASIBILITY_TOL, LOOP_PROJECTOR, project_in_jit
 from dirigid_jax.results import ControlInfo, Status
@@ -164,8 +163,8 @@ class SamplingController:
     The points near an obstacle, which the scoring projects (``scoring.near_points``, padded to
     a power of two), change in number from call to call, and each size not seen before compiles
     the call again (about 10 s on the CPU). The controller therefore pads them with -1 (which
-    changes no value) to at least ``MIN_NEAR`` points (or all points, if fewer): a few sizes at
-    most, each compiled once.
+    changes no value) to at least ``MIN_NEAR`` points (or all points, if fewer;
+    ``near_points(..., minimum=MIN_NEAR)``): a few sizes at most, each compiled once.
     """
 
     def __init__(
@@ -180,13 +179,6 @@ class SamplingController:
         self._key = jax.random.PRNGKey(_checks.integer_setting("seed", seed, 0))
         self._calls = 0
 
-    def _padded_near(self, near: np.ndarray) -> np.ndarray:
-        spec = self.controller.spec
-        if not as_primitives(spec.obstacles):
-            return near
-        size = max(near.shape[0], min(spec.obj.num_points, MIN_NEAR))
-        return np.concatenate([near, np.full(size - near.shape[0], -1, dtype=np.int32)])
-
     def __call__(
         self, state: ObjectState, desired_velocity: Any, weights: Any = None
     ) -> tuple[Array, ControlInfo]:
@@ -195,7 +187,7 @@ class SamplingController:
         pd, w = _motion(spec.obj, desired_velocity, weights)
         key = jax.random.fold_in(self._key, self._calls)
         self._calls += 1
-        near = self._padded_near(np.asarray(near_points(spec, state), dtype=np.int32))
+        near = near_points(spec, state, minimum=MIN_NEAR)
         return _sampling_jit(
             spec,
             state,

@@ -92,16 +92,16 @@ class Scores:
     best_objective: Float[Array, ""]
 
 
-def _near_points(points: np.ndarray, prims: tuple[Any, ...], reach: float) -> np.ndarray:
+def _near_points(
+    points: np.ndarray, prims: tuple[Any, ...], reach: float, minimum: int = 0
+) -> np.ndarray:
     if not prims:
         return np.zeros(0, dtype=np.int32)
     x = jnp.asarray(points)
     sdf = np.min(np.stack([np.asarray(jax.vmap(p.sdf)(x)) for p in prims]), axis=0)
     idx = np.flatnonzero(sdf <= reach).astype(np.int32)
-    if idx.size == 0:
-        return idx
-    size = 1 << int(np.ceil(np.log2(idx.size)))  # bucket sizes: few compilations
-    size = min(size, points.shape[0])
+    size = 1 << int(np.ceil(np.log2(idx.size))) if idx.size else 0  # few sizes compile
+    size = max(min(size, points.shape[0]), min(minimum, points.shape[0]))
     return np.concatenate([idx, np.full(size - idx.size, -1, dtype=np.int32)])
 
 
@@ -134,16 +134,17 @@ def make_problem(
     return problem_core(spec, state, pd, w, near_points(spec, state))
 
 
-def near_points(spec: NewControllerSpec, state: ObjectState) -> Any:
+def near_points(spec: NewControllerSpec, state: ObjectState, minimum: int = 0) -> Any:
     """Indices of the points within one step's reach of an obstacle (host side; padded with -1
-    to a power of two, so few sizes compile)."""
+    to a power of two, and to at least ``minimum`` entries or all points, so few sizes compile;
+    no obstacles: an empty array)."""
     prims = tuple(as_primitives(spec.obstacles))
     if not prims:
         return np.zeros(0, dtype=np.int32)
     p = np.asarray(state.points, dtype=float)
     lever = np.linalg.norm(p[None, :, :] - np.asarray(state.gripper_pos)[:, None, :], axis=-1)
     reach = 2.0 * spec.settings.radius * (1.0 + float(lever.max())) * spec.settings.dt
-    return _near_points(p, prims, reach)
+    return _near_points(p, prims, reach, minimum)
 
 
 def problem_core(
