@@ -21,6 +21,10 @@ class Backend(enum.StrEnum):
 
     JAX = "jax"  # Dykstra's projections inside jit, Clarabel fallback through a host callback
     CLARABEL = "clarabel"  # Clarabel's interior-point SOCP on the host, reached by a callback
+    # Dykstra's projections only, no host callback: NOT_CONVERGED (and the safe command) where
+    # "jax" would fall back to Clarabel; the compiled programs can then be stored by JAX's
+    # persistent compilation cache and exported, which programs with host callbacks cannot.
+    DYKSTRA = "dykstra"
 
 
 class Gradient(enum.StrEnum):

@@ -1,6 +1,6 @@
 """Nearest feasible twist: ``argmin |x - x0|^2  s.t.  x in C`` -- the one solver boundary.
 
-Two backends (:class:`~dirigid_jax.options.Backend`) behind :func:`project`:
+Three backends (:class:`~dirigid_jax.options.Backend`) behind :func:`project`:
 
 * ``"clarabel"``: Clarabel's direct API (an SOCP with one non-negative cone for the collision
   half-spaces, one second-order cone per velocity ball, one per stretching cone). A
@@ -12,6 +12,9 @@ Two backends (:class:`~dirigid_jax.options.Backend`) behind :func:`project`:
 * ``"jax"``: Dykstra's alternating projections onto the balls, the half-spaces and the cones, a
   bounded number of sweeps, entirely in ``jit``. If it does not reach the tolerance it reports
   so and falls back to Clarabel through the same callback (status ``FALLBACK``).
+* ``"dykstra"``: the same sweeps without the fallback (``NOT_CONVERGED`` where ``"jax"`` would
+  fall back): no host callback, so the programs that use it can be kept by JAX's persistent
+  compilation cache and exported.
 
 Solver status is data (:class:`~dirigid_jax.results.Status`, an ``int32`` in the result), never
 an exception. An empty feasible set gives ``INFEASIBLE`` and the safe command x = 0.
@@ -520,11 +523,14 @@ def project_in_jit(
     backend: Backend | str = Backend.JAX,
     projector: ClarabelProjector | None = None,
 ) -> ProjectionResult:
-    """Projection usable inside jit: ``"jax"`` (Dykstra, Clarabel fallback) or ``"clarabel"``."""
+    """Projection usable inside jit: ``"jax"`` (Dykstra, Clarabel fallback), ``"dykstra"``
+    (Dykstra alone: no host callback) or ``"clarabel"``."""
     b = resolve(Backend, backend, "backend")
     if b is Backend.CLARABEL:
         return project_clarabel_in_jit(x0, c, projector)
     res = project_dykstra(x0, c)
+    if b is Backend.DYKSTRA:
+        return res
     need = res.status == Status.NOT_CONVERGED
 
     def fallback(_: Any) -> ProjectionResult:
@@ -546,7 +552,8 @@ def project(
     Args:
         x0: (6G,) stacked twist.
         constraints: the feasible set (:func:`~dirigid_jax.constraints.build_constraints`).
-        backend: ``"clarabel"`` (default here: Newton-polished, exact to ~1e-8) or ``"jax"``.
+        backend: ``"clarabel"`` (default here: Newton-polished, exact to ~1e-8), ``"jax"``
+            (Dykstra, Clarabel where it does not converge) or ``"dykstra"`` (Dykstra alone).
         projector: a :class:`ClarabelProjector` (solver cache); the module default otherwise.
 
     Returns:
@@ -561,7 +568,7 @@ def project(
         if isinstance(x, jax.core.Tracer):
             return project_clarabel_in_jit(x, constraints, projector or DEFAULT_PROJECTOR)
         return project_clarabel_host(x, constraints, projector)
-    return _project_jax_jit(x, constraints)
+    return _project_jax_jit(x, constraints, b)
 
 
-_project_jax_jit = jax.jit(lambda x, c: project_in_jit(x, c, Backend.JAX))
+_project_jax_jit = jax.jit(project_in_jit, static_argnums=(2,))

@@ -225,7 +225,7 @@ def test_float32_with_x64_disabled():
         st = dj.ObjectState.create(pts, pts[[0, -1]] + [0, 0, 0.1], np.stack([np.eye(3)] * 2))
         table = dj.obstacles.Plane([0, 0, -0.05], [0, 0, 1])
         d = np.tile([0.3, 0.1, 0.0], (P, 1)); d[: P // 2, 0] *= -1
-        for b in ("jax", "clarabel"):
+        for b in ("jax", "dykstra", "clarabel"):
             q, info = dj.NewController(obj, pairs, obstacles=table, backend=b)(st, d)
             assert q.dtype == np.float32, q.dtype
             assert dj.Status(int(info.status)) is dj.Status.SOLVED, (b, int(info.status))

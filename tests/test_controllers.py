@@ -15,7 +15,7 @@ from dirigid_jax import controllers as ctl
 from dirigid_jax import obstacles as ob
 from dirigid_jax.constraints import ConstraintSet, ConstraintSettings, max_violation
 from dirigid_jax.optimize import central_gradient
-from dirigid_jax.projection import ClarabelProjector, project
+from dirigid_jax.projection import ClarabelProjector, project, project_dykstra
 from dirigid_jax.results import Status
 from tests import reference as ref
 
@@ -145,6 +145,52 @@ def _cvxpy_projection(x0, c: ConstraintSet):
 def _multiplier(con):
     d = con.dual_value
     return float(np.ravel(d[0] if isinstance(d, list) else d)[0])
+
+
+# Seeds of _random_set (cones on) whose projection Dykstra's sweeps do not finish within their
+# cap (found by a search over seeds 0-99; the "jax" backend falls back to Clarabel there).
+DYKSTRA_CAP_SEEDS = (24, 52, 65, 92)
+
+
+def test_dykstra_backend_is_dykstra_alone_and_says_where_it_stops():
+    stopped = 0
+    for seed in DYKSTRA_CAP_SEEDS:
+        rng = np.random.default_rng(seed)
+        c = _random_set(rng, cones=True)
+        x0 = rng.standard_normal(12) * rng.choice([0.05, 0.3, 1.0])
+        alone = project(x0, c, backend="dykstra")
+        ref = project_dykstra(jnp.asarray(x0), c)
+        with_fallback = project(x0, c, backend="jax")
+        assert int(alone.status) == int(ref.status)
+        np.testing.assert_array_equal(np.asarray(alone.x), np.asarray(ref.x))
+        if int(alone.status) == Status.NOT_CONVERGED:
+            stopped += 1
+            assert int(with_fallback.status) == Status.FALLBACK
+        else:
+            assert int(alone.status) == Status.SOLVED
+            assert int(with_fallback.status) == Status.SOLVED
+    assert stopped >= 1  # the cap is met somewhere, so the status is exercised
+
+
+def test_dykstra_backend_compiles_without_a_host_callback_and_gives_the_same_command():
+    rng = np.random.default_rng(3)
+    state = _state(rng, 1.0, 0.01)
+    desired = jnp.asarray(_desired(rng))
+    weights = jnp.ones(P)
+    warm = jnp.zeros(12)
+    alone = CONTROLLERS["jax"].replace(backend="dykstra")
+
+    def program(ctrl):
+        args = (ctrl.spec, state, desired, weights, warm)
+        return jax.jit(ctl.new_control).lower(*args).as_text().lower()
+
+    # JAX's persistent compilation cache refuses programs with host callbacks.
+    assert "callback" in program(CONTROLLERS["jax"])
+    assert "callback" not in program(alone)
+    q_j, info_j = CONTROLLERS["jax"](state, desired)
+    q_d, info_d = alone(state, desired)
+    assert int(info_j.status) == Status.SOLVED and int(info_d.status) == Status.SOLVED
+    np.testing.assert_allclose(np.asarray(q_d), np.asarray(q_j), atol=1e-12)
 
 
 @pytest.mark.parametrize("bound", list(dj.VelocityBound))
