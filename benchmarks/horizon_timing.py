@@ -8,7 +8,10 @@ the host, seeds scored, Adam iterations through the rollout, the first step proj
 is timed (median of repeated calls after the compiling first one, blocked on the command), for
 the default settings and variants of one setting each. Planning precision: float32 (the
 default) and float64 for the defaults. ``rolled`` keeps the rollout's loop rolled, which the
-default ``unroll`` does on the CPU only (there the two are the same program).
+default ``unroll`` does on the CPU only (there the two are the same program); ``dykstra`` runs
+the defaults with the projection backend ``"dykstra"`` (no host callback in the plan). Per scene
+the JSON also gives the host-side task cost of one call (``host_task_cost_ms``), which every
+variant pays.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -37,7 +41,9 @@ VARIANTS = {
     "iterations_25": {"iterations": 25},
     "horizon_5": {"horizon": 5},
     "rolled": {"unroll": 1},  # the rollout's loop rolled (the default unrolls it on a GPU)
+    "dykstra": {},  # default settings, projection backend "dykstra" (no host callback)
 }
+BACKENDS = {"dykstra": "dykstra"}  # variants that change the controller's projection backend
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,9 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from dirigid_jax.experiments.paper_tasks import paper_task
-    from dirigid_jax.horizon import HorizonController, HorizonSettings
+    from dirigid_jax.horizon import HorizonController, HorizonSettings, make_task_cost
     from dirigid_jax.loop import paper_controller
     from dirigid_jax.sim import make_scene
+    from dirigid_jax.tasks import field_grid
 
     out: dict = {"machine": _timing.machine(), "scenes": {}}
     for name in args.scenes:
@@ -76,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
             if label not in args.variants or (args.quick and label != "default"):
                 continue
             settings = dataclasses.replace(HorizonSettings(), **change)
-            h = HorizonController(base, task, settings)
+            ctrl = base.replace(backend=BACKENDS[label]) if label in BACKENDS else base
+            h = HorizonController(ctrl, task, settings)
             t0 = time.perf_counter()
             h(state)
             first = time.perf_counter() - t0
@@ -89,12 +97,23 @@ def main(argv: list[str] | None = None) -> int:
                 "settings": {
                     f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)
                 },
+                "backend": str(ctrl.spec.backend),
                 "first_call_s": first,
                 "ms_per_call_median": float(np.median(times) * 1e3),
                 "ms_per_call_min": float(np.min(times) * 1e3),
             }
             print(f"{name} {label}: {rows[label]['ms_per_call_median']:.1f} ms", flush=True)
-        out["scenes"][name] = {"points": scene.num_points, "variants": rows}
+        # The host-side part of every call: the task cost's candidates (nearest points).
+        grid = jnp.asarray(field_grid(task, fill="extend"))
+        s0 = HorizonSettings()
+        host = _timing.median_seconds(
+            lambda: make_task_cost(task, state.points, s0.candidates, s0.temperature, grid), 5
+        )
+        out["scenes"][name] = {
+            "points": scene.num_points,
+            "host_task_cost_ms": host * 1e3,
+            "variants": rows,
+        }
     _timing.write_json(args.out, out)
     return 0
 
