@@ -41,9 +41,9 @@ VARIANTS = {
     "iterations_25": {"iterations": 25},
     "horizon_5": {"horizon": 5},
     "rolled": {"unroll": 1},  # the rollout's loop rolled (the default unrolls it on a GPU)
-    "dykstra": {},  # default settings, projection backend "dykstra" (no host callback)
+    # Default settings with the controller's projection backend "dykstra" (no host callback).
+    "dykstra": {"backend": "dykstra"},
 }
-BACKENDS = {"dykstra": "dykstra"}  # variants that change the controller's projection backend
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -82,8 +82,10 @@ def main(argv: list[str] | None = None) -> int:
         for label, change in VARIANTS.items():
             if label not in args.variants or (args.quick and label != "default"):
                 continue
+            change = dict(change)
+            backend = change.pop("backend", None)  # a controller change, not a setting
             settings = dataclasses.replace(HorizonSettings(), **change)
-            ctrl = base.replace(backend=BACKENDS[label]) if label in BACKENDS else base
+            ctrl = base if backend is None else base.replace(backend=backend)
             h = HorizonController(ctrl, task, settings)
             t0 = time.perf_counter()
             h(state)

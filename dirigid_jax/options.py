@@ -23,7 +23,8 @@ class Backend(enum.StrEnum):
     CLARABEL = "clarabel"  # Clarabel's interior-point SOCP on the host, reached by a callback
     # Dykstra's projections only, no host callback: NOT_CONVERGED (and the safe command) where
     # "jax" would fall back to Clarabel; the compiled programs can then be stored by JAX's
-    # persistent compilation cache and exported, which programs with host callbacks cannot.
+    # persistent compilation cache and serialized by jax.export, which programs with host
+    # callbacks cannot.
     DYKSTRA = "dykstra"
 
 

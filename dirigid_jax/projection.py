@@ -14,7 +14,7 @@ Three backends (:class:`~dirigid_jax.options.Backend`) behind :func:`project`:
   so and falls back to Clarabel through the same callback (status ``FALLBACK``).
 * ``"dykstra"``: the same sweeps without the fallback (``NOT_CONVERGED`` where ``"jax"`` would
   fall back): no host callback, so the programs that use it can be kept by JAX's persistent
-  compilation cache and exported.
+  compilation cache and serialized by ``jax.export``.
 
 Solver status is data (:class:`~dirigid_jax.results.Status`, an ``int32`` in the result), never
 an exception. An empty feasible set gives ``INFEASIBLE`` and the safe command x = 0.

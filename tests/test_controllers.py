@@ -148,7 +148,7 @@ def _multiplier(con):
 
 
 # Seeds of _random_set (cones on) whose projection Dykstra's sweeps do not finish within their
-# cap (found by a search over seeds 0-99; the "jax" backend falls back to Clarabel there).
+# cap (all such seeds among 0-92, found by a search; the "jax" backend falls back to Clarabel there).
 DYKSTRA_CAP_SEEDS = (24, 52, 65, 92)
 
 
