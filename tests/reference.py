@@ -136,21 +136,43 @@ def fd_normal(f, x, h=1e-7):
 
 
 def march_entry(f, p, delta, steps=4000):
-    """First t in [0, 1) with f(p + t delta) < 0 by a uniform march then bisection (or None)."""
+    """First t of the grid ``linspace(0, 1, steps + 1)[1:]`` with f(p + t delta) < 0, refined by
+    bisection from the grid point before it (or None).
+
+    Every SDF here is 1-Lipschitz (an exact distance, or a minimum of exact distances), so where
+    f(x) = d > 0 no point within d of x has f < 0: the march does not evaluate the grid points
+    within that distance (less one grid step, for rounding). It returns what evaluating every
+    grid point returns, to the bit (``uniform_march_entry``; checked in test_obstacles.py).
+    """
     ts = np.linspace(0.0, 1.0, steps + 1)
-    prev = 0.0
-    for t in ts[1:]:
-        if f(p + t * delta) < 0:
-            lo, hi = prev, t
-            for _ in range(80):
-                mid = 0.5 * (lo + hi)
-                if f(p + mid * delta) < 0:
-                    hi = mid
-                else:
-                    lo = mid
-            return 0.5 * (lo + hi)
-        prev = t
+    spacing = np.linalg.norm(delta) / steps  # distance between neighbouring grid points
+    k = 1
+    while k <= steps:
+        d = f(p + ts[k] * delta)
+        if d < 0:
+            return _bisect(f, p, delta, ts[k - 1], ts[k])
+        skip = max(int(d / spacing) - 1, 0) if spacing > 0 else 0
+        k += skip + 1
     return None
+
+
+def uniform_march_entry(f, p, delta, steps=4000):
+    """march_entry evaluating every grid point (the definition; slow)."""
+    ts = np.linspace(0.0, 1.0, steps + 1)
+    for k in range(1, steps + 1):
+        if f(p + ts[k] * delta) < 0:
+            return _bisect(f, p, delta, ts[k - 1], ts[k])
+    return None
+
+
+def _bisect(f, p, delta, lo, hi):
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if f(p + mid * delta) < 0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
 
 
 def project_point(f, p, v, dt):

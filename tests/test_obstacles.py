@@ -74,6 +74,7 @@ def test_ray_entry_matches_brute_force_march(name):
     prim, f = PRIMS[name]
     rng = np.random.default_rng(1)
     c = _center(name)
+    entry, sdf = jax.jit(prim.ray_entry), jax.jit(prim.sdf)
     checked = hits = 0
     for _ in range(60):
         p = c + rng.uniform(-0.5, 0.5, 3)
@@ -81,7 +82,7 @@ def test_ray_entry_matches_brute_force_march(name):
             continue
         aim = c + rng.uniform(-0.1, 0.1, 3) - p
         delta = aim * rng.uniform(0.2, 1.6)
-        hit, t = prim.ray_entry(jnp.asarray(p), jnp.asarray(delta))
+        hit, t = entry(jnp.asarray(p), jnp.asarray(delta))
         t_ref = ref.march_entry(f, p, delta)
         checked += 1
         if t_ref is None:
@@ -90,8 +91,32 @@ def test_ray_entry_matches_brute_force_march(name):
             hits += 1
             assert bool(hit)
             assert abs(float(t) - t_ref) < 1e-9
-            assert abs(float(prim.sdf(jnp.asarray(p + float(t) * delta)))) < SURFACE_TOL
+            assert abs(float(sdf(jnp.asarray(p + float(t) * delta)))) < SURFACE_TOL
     assert checked > 20 and hits > 5 and hits < checked
+
+
+def test_reference_march_skips_only_grid_points_it_may_skip():
+    """The brute-force march skips grid points by the SDFs' Lipschitz bound; it must return
+    exactly what evaluating every grid point returns, hits (some grazing) and misses alike."""
+    fs = [PRIMS[k][1] for k in PRIMS]
+
+    def f(x):
+        return ref.union_sdf(x, fs)
+
+    rng = np.random.default_rng(5)
+    results = []
+    for _ in range(40):
+        p = rng.uniform(-0.5, 0.5, 3)
+        if f(p) <= 0:
+            continue
+        centre = _center(list(PRIMS)[len(results) % len(PRIMS)])
+        delta = (centre + rng.uniform(-0.25, 0.25, 3) - p) * rng.uniform(0.3, 1.5)
+        fast = ref.march_entry(f, p, delta, steps=1000)
+        full = ref.uniform_march_entry(f, p, delta, steps=1000)
+        assert fast == full, (p, delta, fast, full)
+        results.append(fast)
+    hits = sum(t is not None for t in results)
+    assert len(results) > 20 and 5 < hits < len(results)
 
 
 def _aimed_steps(f, centres, seed, inside_every):
@@ -337,7 +362,7 @@ def test_runs_of_one_primitive_type_match_the_brute_force_union():
     # Derivatives away from kinks: points and velocities nudged so no entry sits on an edge.
     sel = jnp.asarray(pts[changed][:8]), jnp.asarray(vel[changed][:8])
     check_grads(
-        lambda p, v: ob.project_velocities(p, v, prims, 0.1),
+        jax.jit(lambda p, v: ob.project_velocities(p, v, prims, 0.1)),
         sel,
         order=1,
         modes=["rev"],
