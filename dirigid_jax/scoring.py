@@ -131,7 +131,7 @@ def make_problem(
     )
     if not isinstance(w, jax.core.Tracer) and np.any(np.asarray(w) < 0):
         raise ValueError("weights: expected non-negative per-point weights")
-    return problem_core(spec, state, pd, w, near_points(spec, state))
+    return _problem_core_jit(spec, state, pd, w, near_points(spec, state))
 
 
 def near_points(spec: NewControllerSpec, state: ObjectState, minimum: int = 0) -> Any:
@@ -294,6 +294,9 @@ def _best(obj: Array, viol: Array) -> Scores:
 
 
 _score_jit = jax.jit(_score_core, static_argnames=("chunk",))
+# One compiled program instead of ~150 operations dispatched (and on first use compiled) one by
+# one: a fresh process's first make_problem took 8.3 s that way, its later calls 0.22 s.
+_problem_core_jit = jax.jit(problem_core)
 
 
 def _candidates(problem: ScoringProblem, candidates: Any) -> Any:
