@@ -14,6 +14,7 @@ import sys
 import numpy as np
 import pytest
 
+from dirigid_jax import cli
 from dirigid_jax.experiments import EXPERIMENTS, run_experiment
 from dirigid_jax.experiments.report import write_report
 from dirigid_jax.logs import load_log
@@ -166,21 +167,37 @@ def test_every_experiment_quick_and_the_full_report(quick_dir):
     assert "online fitting" in text
 
 
-def test_cli_help_and_bad_input(tmp_path):
+def test_cli_help_and_bad_input(tmp_path, capsys):
+    # Two runs of the installed entry point as a user types it; the other cases call the same
+    # main() in this process (each fresh interpreter spends seconds importing JAX).
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    run = lambda *a: subprocess.run(  # noqa: E731
-        [sys.executable, "-m", "dirigid_jax.cli", *a],
+    out = subprocess.run(
+        [sys.executable, "-m", "dirigid_jax.cli", "--help"],
         capture_output=True,
         text=True,
         timeout=300,
         env=env,
     )
-    out = run("--help")
     assert out.returncode == 0 and "experiment" in out.stdout and "report" in out.stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "dirigid_jax.cli", "experiment", "flying-carpet", "--out", "x"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert out.returncode == 2 and "NAME: expected one of" in out.stderr
+
+    def run(*argv):
+        try:
+            code = cli.main(list(argv))
+        except SystemExit as stop:  # argparse's --help and usage errors
+            code = stop.code
+        captured = capsys.readouterr()
+        return subprocess.CompletedProcess(argv, code, captured.out, captured.err)
+
     out = run("experiment", "--help")
     assert out.returncode == 0 and "--quick" in out.stdout and "accuracy-rope" in out.stdout
-    out = run("experiment", "flying-carpet", "--out", str(tmp_path))
-    assert out.returncode == 2 and "NAME: expected one of" in out.stderr
     blocked = tmp_path / "file"
     blocked.write_text("")
     out = run("experiment", "accuracy-rope", "--quick", "--out", str(blocked / "sub"))
