@@ -94,7 +94,7 @@ def test_loss_gradient_equals_finite_differences():
     for kind, init in (("new", dj.DirectionalRigidity()), ("benchmark", dj.DiminishingRigidity())):
         z = fit_.to_log_params(init)
         check_grads(
-            lambda zz, k=kind: fit_.velocity_loss(fit_.from_log_params(k, zz), data),
+            jax.jit(lambda zz, k=kind: fit_.velocity_loss(fit_.from_log_params(k, zz), data)),
             (z,),
             order=1,
             modes=["rev"],

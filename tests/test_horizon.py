@@ -198,8 +198,10 @@ def test_one_step_horizon_is_the_one_step_objective():
     tc = hz.tracking_cost(state.points, desired, weights)
     s = hz.HorizonSettings(horizon=1, substeps=1, stretch_weight=0.0, effort_weight=0.0)
     q = jnp.asarray(0.04 * rng.normal(size=(5, 2, 6)))
-    e = jax.vmap(lambda x: dj.controller_objective(ctrl.spec, state, desired, weights, x))(q)
-    got = jax.vmap(lambda x: hz.plan_cost(ctrl.spec, s, tc, state, x[None]))(q)
+    e = jax.jit(jax.vmap(lambda x: dj.controller_objective(ctrl.spec, state, desired, weights, x)))(
+        q
+    )
+    got = jax.jit(jax.vmap(lambda x: hz.plan_cost(ctrl.spec, s, tc, state, x[None])))(q)
     np.testing.assert_allclose(got, SETTINGS.dt**2 * e**2, rtol=1e-10)
 
 

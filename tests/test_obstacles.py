@@ -290,13 +290,13 @@ def test_closed_form_normals_equal_the_autodiff_normal_with_finite_jacobians(nam
     kinks, degenerate = _singular_points(name)
     rng = np.random.default_rng(7)
     x = jnp.asarray(np.concatenate([_center(name) + rng.uniform(-0.4, 0.4, (300, 3)), kinks]))
-    got = np.asarray(jax.vmap(prim.outward_normal)(x))
-    want = np.asarray(jax.vmap(prim.autodiff_normal)(x))
+    got = np.asarray(jax.jit(jax.vmap(prim.outward_normal))(x))
+    want = np.asarray(jax.jit(jax.vmap(prim.autodiff_normal))(x))
     np.testing.assert_allclose(got, want, atol=1e-12)
     special = jnp.asarray(np.array(kinks + degenerate))
-    lengths = np.linalg.norm(np.asarray(jax.vmap(prim.outward_normal)(special)), axis=1)
+    lengths = np.linalg.norm(np.asarray(jax.jit(jax.vmap(prim.outward_normal))(special)), axis=1)
     assert np.all((np.abs(lengths - 1.0) < 1e-12) | (lengths == 0.0)), lengths
-    jac = jax.vmap(jax.jacfwd(prim.outward_normal))(special)
+    jac = jax.jit(jax.vmap(jax.jacfwd(prim.outward_normal)))(special)
     assert bool(jnp.all(jnp.isfinite(jac)))
 
 
