@@ -49,7 +49,7 @@ def _model_data(params, n=48, seed=0, obstacles=True):
         state = dj.ObjectState(points=p, gripper_pos=x, gripper_rot=r)
         return dj.predict_velocities(params, OBJ, state, t, obs, 0.01)
 
-    vel = jax.vmap(one)(pts, pos, rot, tw)
+    vel = jax.jit(jax.vmap(one))(pts, pos, rot, tw)
     free = ~np.asarray(GRASP).any(axis=0)
     return fit_.Transitions(
         obj=OBJ,
