@@ -167,10 +167,12 @@ def test_every_experiment_quick_and_the_full_report(quick_dir):
     assert "online fitting" in text
 
 
-def test_cli_help_and_bad_input(tmp_path, capsys):
+def test_cli_help_and_bad_input(tmp_path, capsys, monkeypatch):
     # Two runs of the installed entry point as a user types it; the other cases call the same
-    # main() in this process (each fresh interpreter spends seconds importing JAX).
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    # main() in this process (each fresh interpreter spends seconds importing JAX). main() sets
+    # MUJOCO_GL if unset: monkeypatch puts this process's environment back afterwards.
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
+    env = dict(os.environ)
     out = subprocess.run(
         [sys.executable, "-m", "dirigid_jax.cli", "--help"],
         capture_output=True,
