@@ -159,10 +159,10 @@ def test_dykstra_backend_is_dykstra_alone_and_says_where_it_stops():
         c = _random_set(rng, cones=True)
         x0 = rng.standard_normal(12) * rng.choice([0.05, 0.3, 1.0])
         alone = project(x0, c, backend="dykstra")
-        ref = project_dykstra(jnp.asarray(x0), c)
+        sweeps = project_dykstra(jnp.asarray(x0), c)
         with_fallback = project(x0, c, backend="jax")
-        assert int(alone.status) == int(ref.status)
-        np.testing.assert_array_equal(np.asarray(alone.x), np.asarray(ref.x))
+        assert int(alone.status) == int(sweeps.status)
+        np.testing.assert_array_equal(np.asarray(alone.x), np.asarray(sweeps.x))
         if int(alone.status) == Status.NOT_CONVERGED:
             stopped += 1
             assert int(with_fallback.status) == Status.FALLBACK
