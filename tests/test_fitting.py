@@ -223,7 +223,12 @@ def test_fit_command_on_mujoco_logs(tmp_path, capsys):
     p = load_params(str(out), "new")
     assert isinstance(p, dj.DirectionalRigidity)
     assert float(p.k_g) == pytest.approx(r["params"]["k_g"])
+    capsys.readouterr()
+    # A wrong --out is refused before the fit (default 100 steps), not after it.
     assert main(["fit", paths[0], "--model", "new", "--out", str(tmp_path / "x.txt")]) == 2
+    err = capsys.readouterr().err
+    assert "--out: expected a .json file name" in err and "fit new" not in err  # no progress bar
+    assert not (tmp_path / "x.txt").exists() and not (tmp_path / "x.png").exists()
     assert main(["fit", paths[0], "--holdout", paths[0], "--model", "new", "--out", str(out)]) == 2
     missing = str(tmp_path / "missing.npz")
     assert main(["fit", missing, "--model", "new", "--out", str(out)]) == 2

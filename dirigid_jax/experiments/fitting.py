@@ -237,6 +237,9 @@ def fit_command(
     train = [p for p in paths if p not in held]
     if not train:
         raise ValueError("LOGS: every log is held out; nothing left to fit on")
+    dest = Path(out_path)  # checked before the fit, which may take minutes
+    if dest.suffix != ".json":
+        raise ValueError(f"--out: expected a .json file name, got {out_path}")
     settings = FitSettings(steps=steps, optimizer=optimizer)
     result = fit_logs(
         [load_log(p) for p in train],
@@ -247,9 +250,6 @@ def fit_command(
         progress=progress,
         names=([Path(p).name for p in train], [Path(p).name for p in held]),
     )
-    dest = Path(out_path)
-    if dest.suffix != ".json":
-        raise ValueError(f"--out: expected a .json file name, got {out_path}")
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(result, indent=2))
     pyplot = plt()
