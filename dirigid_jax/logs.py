@@ -26,6 +26,7 @@ controller, parameters, version).
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -125,10 +126,17 @@ def load_log(path: str | Path) -> Log:
     if not p.exists():
         raise ValueError(f"path: no log file at {p}")
     try:
-        with np.load(p, allow_pickle=False) as z:
+        z = np.load(p, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        # EOFError: an empty file; BadZipFile: a damaged or non-zip file named .npz
+        raise ValueError(f"{p}: not a readable .npz log ({err or type(err).__name__})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):  # a bare .npy array
+        raise ValueError(f"{p}: not a readable .npz log (one array, not an .npz archive)")
+    try:
+        with z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{p}: not a readable .npz log ({err})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"{p}: not a readable .npz log ({err or type(err).__name__})") from None
     _check(arrays, str(p))
     desc = json.loads(str(arrays.pop("obstacles"))) if "obstacles" in arrays else []
     meta = json.loads(str(arrays.pop("meta"))) if "meta" in arrays else {}

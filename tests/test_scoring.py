@@ -160,16 +160,18 @@ def test_sampling_controller_commands_are_feasible_and_reproducible():
     a = SamplingController(ctrl, SamplingSettings(num_samples=64, num_refine=2), seed=3)
     b = SamplingController(ctrl, SamplingSettings(num_samples=64, num_refine=2), seed=3)
     c = make_problem(ctrl.spec, state, desired, weights).constraints
+    # The checks as compiled programs (eagerly, each operation would compile on its own).
+    objective, violation = jax.jit(dj.controller_objective), jax.jit(max_violation)
     x_new, _ = ctrl(state, desired, weights)
-    e_new = dj.controller_objective(ctrl.spec, state, desired, weights, x_new)
+    e_new = objective(ctrl.spec, state, desired, weights, x_new)
     for _ in range(2):
         xa, info = a(state, desired, weights)
         xb, _ = b(state, desired, weights)
         np.testing.assert_array_equal(xa, xb)
-        assert float(max_violation(xa.reshape(-1), c)) <= 1e-7
+        assert float(violation(xa.reshape(-1), c)) <= 1e-7
         assert float(info.objective_end) <= float(info.objective_start) + 1e-12
         # no worse than the new controller's own command
-        e_s = dj.controller_objective(ctrl.spec, state, desired, weights, xa)
+        e_s = objective(ctrl.spec, state, desired, weights, xa)
         assert float(e_s) <= float(e_new) + 1e-6
 
 

@@ -194,6 +194,15 @@ def test_log_round_trip_and_missing_arrays(tmp_path):
         load_log(tmp_path / "broken.npz")
     with pytest.raises(ValueError, match="no log file"):
         load_log(tmp_path / "nothing.npz")
+    # Files that are not .npz logs: empty, not a zip, a bare .npy array, a pickle-only archive.
+    (tmp_path / "empty.npz").write_bytes(b"")
+    (tmp_path / "text.npz").write_text("not a log")
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    np.savez(tmp_path / "objects.npz", x=np.array([{"a": 1}], dtype=object))
+    (tmp_path / "damaged.npz").write_bytes((tmp_path / "run.npz").read_bytes()[:200])
+    for name in ("empty.npz", "text.npz", "array.npy", "objects.npz", "damaged.npz"):
+        with pytest.raises(ValueError, match=r"not a readable \.npz log"):
+            load_log(tmp_path / name)
     bad = _log()
     bad.arrays["gamma"] = np.ones(7)
     with pytest.raises(ValueError, match="gamma"):
