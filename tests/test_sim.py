@@ -8,6 +8,7 @@ obstacle surfaces, the paper-resolution cloth hangs unstretched, the arms track 
 from __future__ import annotations
 
 import functools
+from types import SimpleNamespace
 
 import jax
 import mujoco
@@ -317,6 +318,28 @@ def test_render_frames_and_mp4(tmp_path):
     out = rd.save_mp4(rec.frames, tmp_path / "run.mp4", fps=10)
     if out is not None:
         assert out.stat().st_size > 0
+
+
+def test_matplotlib_fallback_reuses_its_figure_with_the_pixels_of_a_fresh_one():
+    """Machines without OpenGL get matplotlib frames; one figure per recorder, updated per frame,
+    must draw what a new figure per frame draws (moving points, a moving view cube)."""
+    rng = np.random.default_rng(5)
+    obs = [
+        SimpleNamespace(
+            points=rng.normal(size=(9, 3)) * 0.2 + k, gripper_pos=rng.normal(size=(2, 3))
+        )
+        for k in range(3)
+    ]
+    reused = rd._MatplotlibCanvas(160, 120)
+    frames = [reused.draw(o) for o in obs]
+    reused.close()
+    for o, frame in zip(obs, frames, strict=True):
+        fresh = rd._MatplotlibCanvas(160, 120)
+        expected = fresh.draw(o)
+        fresh.close()
+        assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8
+        np.testing.assert_array_equal(frame, expected)
+    assert not np.array_equal(frames[0], frames[1])
 
 
 @pytest.mark.slow  # MJX compilation (about 25 s); the capsule rope is an optional extra

@@ -57,6 +57,7 @@ class FrameRecorder:
         self.frames: list[np.ndarray] = []
         self.backend = renderer_backend(scene.model)
         self._renderer = None
+        self._canvas: _MatplotlibCanvas | None = None
         self._camera = None
         if self.backend != "matplotlib":
             import mujoco
@@ -76,7 +77,9 @@ class FrameRecorder:
             self._renderer.update_scene(self.scene.data, camera=self._camera)
             frame = self._renderer.render().copy()
         else:
-            frame = _matplotlib_frame(self.scene, self.width, self.height)
+            if self._canvas is None:
+                self._canvas = _MatplotlibCanvas(self.width, self.height)
+            frame = self._canvas.draw(self.scene.observe())
         self.frames.append(frame)
         return frame
 
@@ -84,28 +87,44 @@ class FrameRecorder:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if self._canvas is not None:
+            self._canvas.close()
+            self._canvas = None
 
 
-def _matplotlib_frame(scene: Any, width: int, height: int) -> np.ndarray:
-    import matplotlib
+class _MatplotlibCanvas:
+    """The fallback's frames: a 3-D scatter of the points (blue) and grippers (red) in a 1 m
+    cube around the points' mean. One figure per recorder, its data replaced per frame (the same
+    pixels as a fresh figure each time, in about half the time)."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def __init__(self, width: int, height: int) -> None:
+        import matplotlib
 
-    obs = scene.observe()
-    fig = plt.figure(figsize=(width / 100, height / 100), dpi=100)
-    ax = fig.add_subplot(projection="3d")
-    p = obs.points
-    ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=4, c="tab:blue")
-    g = obs.gripper_pos
-    ax.scatter(g[:, 0], g[:, 1], g[:, 2], s=30, c="tab:red")
-    c = p.mean(axis=0)
-    for f, k in ((ax.set_xlim, 0), (ax.set_ylim, 1), (ax.set_zlim, 2)):
-        f(c[k] - 0.5, c[k] + 0.5)
-    fig.canvas.draw()
-    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()  # type: ignore[attr-defined]
-    plt.close(fig)
-    return img
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        self._plt = plt
+        self.fig = plt.figure(figsize=(width / 100, height / 100), dpi=100)
+        self.ax = self.fig.add_subplot(projection="3d")
+        self.points: Any = None
+        self.grippers: Any = None
+
+    def draw(self, obs: Any) -> np.ndarray:
+        p, g = np.asarray(obs.points), np.asarray(obs.gripper_pos)
+        if self.points is None:
+            self.points = self.ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=4, c="tab:blue")
+            self.grippers = self.ax.scatter(g[:, 0], g[:, 1], g[:, 2], s=30, c="tab:red")
+        else:
+            self.points._offsets3d = (p[:, 0], p[:, 1], p[:, 2])
+            self.grippers._offsets3d = (g[:, 0], g[:, 1], g[:, 2])
+        c = p.mean(axis=0)
+        for f, k in ((self.ax.set_xlim, 0), (self.ax.set_ylim, 1), (self.ax.set_zlim, 2)):
+            f(c[k] - 0.5, c[k] + 0.5)
+        self.fig.canvas.draw()
+        return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()  # type: ignore[attr-defined]
+
+    def close(self) -> None:
+        self._plt.close(self.fig)
 
 
 def save_png(frame: np.ndarray, path: str | Path) -> Path:
