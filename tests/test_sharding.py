@@ -38,7 +38,8 @@ SCRIPT = textwrap.dedent(
     sharded = fit_.shard(data)
     assert len(sharded.points.sharding.device_set) == 4
     p = dj.DirectionalRigidity(3.0, 8.0, 15.0)
-    np.testing.assert_allclose(fit_.velocity_loss(p, sharded), fit_.velocity_loss(p, data), rtol=1e-12)
+    loss = jax.jit(fit_.velocity_loss)  # eagerly, every operation would compile for 4 devices
+    np.testing.assert_allclose(loss(p, sharded), loss(p, data), rtol=1e-12)
     s = fit_.FitSettings(steps=20)
     r1, r2 = fit_.fit(dj.DirectionalRigidity(), data, s), fit_.fit(dj.DirectionalRigidity(), sharded, s)
     for k, v in fit_.params_dict(r1.params).items():
