@@ -121,19 +121,23 @@ def test_controller_gradients_raise_a_clear_error_and_objective_is_differentiabl
     with pytest.raises(ValueError, match="controller_objective"):
         jax.grad(lambda d: ctrl(STATE, d)[0].sum())(jnp.asarray(DESIRED))
     w = jnp.ones(P)
+    # Jitted: the same checks, compiled once instead of dispatched operation by operation.
     check_grads(
-        lambda t: dj.controller_objective(ctrl.spec, STATE, DESIRED, w, t),
+        jax.jit(lambda t: dj.controller_objective(ctrl.spec, STATE, DESIRED, w, t)),
         (TWIST + 0.01,),
         1,
         modes=("rev",),
     )
-    g = jax.grad(lambda d: dj.controller_objective(ctrl.spec, STATE, d, w, TWIST))(DESIRED)
+    g = jax.jit(jax.grad(lambda d: dj.controller_objective(ctrl.spec, STATE, d, w, TWIST)))(DESIRED)
     assert bool(jnp.all(jnp.isfinite(g)))
     # Singular point: e = 0 (hold still, zero twist), where the norm has a kink. The gradient is
     # the subgradient 0 there, not NaN (sqrt's infinite derivative at 0 times a zero factor).
     zero = jnp.zeros((P, 3))
+    grad_at_rest = jax.jit(
+        jax.grad(lambda t: dj.controller_objective(ctrl.spec, STATE, zero, w, t))
+    )
     for t0 in (jnp.zeros((2, 6)), jnp.zeros((2, 6)).at[0, 0].set(1e-30)):
-        g0 = jax.grad(lambda t: dj.controller_objective(ctrl.spec, STATE, zero, w, t))(t0)
+        g0 = grad_at_rest(t0)
         assert bool(jnp.all(jnp.isfinite(g0))), g0
 
 

@@ -114,7 +114,8 @@ def test_loss_equals_a_plain_numpy_evaluation():
             np.asarray(data.weights[k]) * np.sum((pred - np.asarray(data.velocity[k])) ** 2, -1)
         )
     expected = err / float(np.sum(data.weights))
-    np.testing.assert_allclose(fit_.velocity_loss(params, data), expected, rtol=1e-12)
+    loss = jax.jit(fit_.velocity_loss)  # one program (eagerly, ~100 operations compile one by one)
+    np.testing.assert_allclose(loss(params, data), expected, rtol=1e-12)
 
 
 def test_online_fitter_moves_toward_the_truth():
@@ -123,7 +124,8 @@ def test_online_fitter_moves_toward_the_truth():
     fitter = fit_.OnlineFitter(
         dj.DirectionalRigidity(), OBJ, (), 0.01, window=20, every=10, steps=20, learning_rate=0.1
     )
-    before = float(fit_.velocity_loss(dj.DirectionalRigidity(), data))
+    loss = jax.jit(fit_.velocity_loss)
+    before = float(loss(dj.DirectionalRigidity(), data))
     updates = []
     for k in range(30):
         state = dj.ObjectState(
@@ -133,7 +135,7 @@ def test_online_fitter_moves_toward_the_truth():
         if new is not None:
             updates.append(fit_.params_dict(new))
     assert len(updates) == 3 and fitter.updates == 3
-    after = float(fit_.velocity_loss(fitter.params, data))
+    after = float(loss(fitter.params, data))
     assert after < 0.5 * before
 
 

@@ -165,7 +165,9 @@ def test_gradients_with_respect_to_parameters():
     def f(k):
         return dj.predict_velocities(dj.DirectionalRigidity(k[0], k[1], k[2]), obj, state, twist)
 
-    check_grads(f, (jnp.array([4.0, 10.0, 20.0]),), order=1, modes=("fwd", "rev"), eps=1e-6)
+    check_grads(
+        jax.jit(f), (jnp.array([4.0, 10.0, 20.0]),), order=1, modes=("fwd", "rev"), eps=1e-6
+    )
 
 
 def _all_finite(tree):
