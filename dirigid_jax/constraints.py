@@ -35,6 +35,7 @@ __all__ = [
     "ConstraintSettings",
     "active_constraints",
     "build_constraints",
+    "build_constraints_core",
     "constraint_names",
     "max_violation",
     "velocity_norms",
@@ -122,8 +123,24 @@ def build_constraints(
     """Assemble C from the current state (pure, jit-compatible), in the dtype of ``points``.
 
     ``obstacles`` are the surfaces the grippers must keep ``l_c`` from; ``gamma`` (the stretch
-    ratio, Eq. 11) is computed from ``points`` when not given.
+    ratio, Eq. 11) is computed from ``points`` when not given. One compiled program, also when
+    called outside ``jit`` (inside a traced function it is inlined).
     """
+    return _build_constraints_jit(
+        settings, points, gripper_pos, rest_distances, pairs, as_primitives(obstacles), gamma
+    )
+
+
+def build_constraints_core(
+    settings: ConstraintSettings,
+    points: Float[Array, "P 3"],
+    gripper_pos: Float[Array, "G 3"],
+    rest_distances: Float[Array, "P P"],
+    pairs: StretchingPairs,
+    obstacles: Any = None,
+    gamma: Float[Array, ""] | None = None,
+) -> ConstraintSet:
+    """:func:`build_constraints` without its own ``jit``: the form the controllers trace."""
     num_g = gripper_pos.shape[0]
     n = 6 * num_g
     dtype = points.dtype
@@ -150,6 +167,11 @@ def build_constraints(
         num_grippers=num_g,
         bound=settings.velocity_bound,
     )
+
+
+# Eagerly, the stretch ratio's row-block loop (a ``lax.map`` over a fresh closure) would be
+# traced and compiled again on every call: ~0.3 s per call for a 39-point rope, measured.
+_build_constraints_jit = jax.jit(build_constraints_core)
 
 
 def velocity_norms(x: Float[Array, " n"], c: ConstraintSet) -> Float[Array, " B"]:

@@ -38,6 +38,7 @@ from dirigid_jax.constraints import (
     ConstraintSettings,
     active_constraints,
     build_constraints,
+    build_constraints_core,
     max_violation,
 )
 from dirigid_jax.geometry import StretchingPairs, check_pairs
@@ -174,7 +175,7 @@ def new_control(
         gripper_obstacles=cast_floats(spec.gripper_obstacles, dtype),
     )
     desired, weights, x_init = cast_floats((desired, weights, warm_start), dtype)
-    c = build_constraints(
+    c = build_constraints_core(
         spec.settings,
         state.points,
         state.gripper_pos,

@@ -46,7 +46,7 @@ from jaxtyping import Array, Float, Int
 from dirigid_jax import _checks
 from dirigid_jax._math import cast_floats, safe_norm, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
-from dirigid_jax.constraints import build_constraints, max_violation
+from dirigid_jax.constraints import build_constraints_core, max_violation
 from dirigid_jax.controllers import NewController, NewControllerSpec
 from dirigid_jax.geometry import soft_stretch_ratio_core
 from dirigid_jax.models import ObjectState, check_state, predict_velocities
@@ -538,7 +538,7 @@ def plan(
     num_g = state.gripper_pos.shape[0]
     horizon = settings.horizon
     warm = warm.astype(dtype)
-    c = build_constraints(
+    c = build_constraints_core(
         spec.settings,
         state.points,
         state.gripper_pos,

@@ -35,7 +35,7 @@ from jaxtyping import Array, Bool, Float, Int
 from dirigid_jax import _checks
 from dirigid_jax._math import cast_floats, safe_norm
 from dirigid_jax._pytree import pytree_dataclass, static_field
-from dirigid_jax.constraints import ConstraintSet, build_constraints, violations
+from dirigid_jax.constraints import ConstraintSet, build_constraints_core, violations
 from dirigid_jax.controllers import NewControllerSpec
 from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state
 from dirigid_jax.obstacles import as_primitives, point_terms, project_given
@@ -173,7 +173,7 @@ def problem_core(
     w_r = jnp.exp(-params.k_r * rho)
     theta = geo.theta.T
     lever = p[None, :, :] - state.gripper_pos[:, None, :]
-    c = build_constraints(
+    c = build_constraints_core(
         spec.settings,
         p,
         state.gripper_pos,

@@ -141,6 +141,33 @@ def test_controller_gradients_raise_a_clear_error_and_objective_is_differentiabl
         assert bool(jnp.all(jnp.isfinite(g0))), g0
 
 
+def test_feasible_set_outside_jit_compiles_once(caplog):
+    """``build_constraints`` and ``NewController.constraints`` called eagerly, state after state
+    (the way a user inspects C): one compilation for the first state, none for later ones. (The
+    stretch ratio's row-block loop used to be traced and compiled again on every call.)"""
+    ctrl = dj.NewController(OBJ, PAIRS, obstacles=TABLE)
+    rng = np.random.default_rng(4)
+
+    def states():
+        for _ in range(3):
+            p = REST_POS * 1.15 + 0.001 * rng.standard_normal(REST_POS.shape)
+            yield dj.ObjectState.create(p, p[[0, P - 1]], STATE.gripper_rot)
+
+    def both(s):
+        a = ctrl.constraints(s)
+        b = dj.build_constraints(ctrl.spec.settings, s.points, s.gripper_pos, REST, PAIRS, TABLE)
+        return a, b
+
+    first = both(next(states()))
+    assert bool(first[0].cone_active) and bool(first[1].cone_active)
+    with jax.log_compiles(True), caplog.at_level("WARNING", logger="jax"):
+        for s in states():
+            a, b = both(s)
+            np.testing.assert_array_equal(a.cone_axis, b.cone_axis)
+    compiles = [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()]
+    assert compiles == []
+
+
 def test_changing_a_controller_returns_a_new_one():
     ctrl = dj.NewController(OBJ, PAIRS, obstacles=TABLE)
     with pytest.raises(AttributeError):

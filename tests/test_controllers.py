@@ -13,11 +13,15 @@ from hypothesis import strategies as st
 import dirigid_jax as dj
 from dirigid_jax import controllers as ctl
 from dirigid_jax import obstacles as ob
-from dirigid_jax.constraints import ConstraintSet, ConstraintSettings, max_violation
+from dirigid_jax.constraints import ConstraintSet, ConstraintSettings
+from dirigid_jax.constraints import max_violation as _max_violation
 from dirigid_jax.optimize import central_gradient
 from dirigid_jax.projection import ClarabelProjector, project, project_dykstra
 from dirigid_jax.results import Status
 from tests import reference as ref
+
+# The feasibility checks as one compiled program (eagerly each operation compiles on its own).
+max_violation = jax.jit(_max_violation)
 
 # Every returned command must lie in C within this (velocity units); the projections are solved
 # to 1e-9 (Dykstra) and 1e-10 (Clarabel), so this leaves two orders of margin.
