@@ -165,7 +165,20 @@ def new_control(
     Returns:
         The command (G, 6) and a :class:`~dirigid_jax.results.ControlInfo`. An empty feasible
         set gives status ``INFEASIBLE`` and zero motion.
+
+    One compiled program also when called outside ``jit`` (eagerly, its loops over fresh
+    closures were traced and compiled again on every call: ~6.5 s per call for a 39-point rope).
     """
+    return _new_control_jit(spec, state, desired, weights, warm_start)
+
+
+def _new_control(
+    spec: NewControllerSpec,
+    state: ObjectState,
+    desired: Float[Array, "P 3"],
+    weights: Float[Array, " P"],
+    warm_start: Float[Array, " n"],
+) -> tuple[Float[Array, "G 6"], ControlInfo]:
     state, desired, weights = _not_differentiable((state, desired, weights))
     dtype = state.points.dtype
     spec = dataclasses.replace(
@@ -216,7 +229,7 @@ def new_control(
     return x.reshape(-1, 6), info
 
 
-_new_control_jit = jax.jit(new_control)
+_new_control_jit = jax.jit(_new_control)
 
 
 def _motion(obj: DeformableObject, desired: Any, weights: Any) -> tuple[Any, Any]:
@@ -534,7 +547,17 @@ def benchmark_control(
     desired: Float[Array, "P 3"],
     weights: Float[Array, " P"],
 ) -> tuple[Float[Array, "G 6"], BenchmarkInfo]:
-    """Berenson 2013 (pure; jit and vmap it). Returns the twist (G, 6) and the info."""
+    """Berenson 2013 (pure; jit and vmap it). Returns the twist (G, 6) and the info. One
+    compiled program also when called outside ``jit``."""
+    return _benchmark_control_jit(spec, state, desired, weights)
+
+
+def _benchmark_control(
+    spec: BenchmarkSpec,
+    state: ObjectState,
+    desired: Float[Array, "P 3"],
+    weights: Float[Array, " P"],
+) -> tuple[Float[Array, "G 6"], BenchmarkInfo]:
     dtype = state.points.dtype
     s = spec.settings
     params, obstacles, rest_lengths = cast_floats(
@@ -574,7 +597,7 @@ def benchmark_control(
     return jnp.where(ok, q, jnp.zeros_like(q)), info
 
 
-_benchmark_control_jit = jax.jit(benchmark_control)
+_benchmark_control_jit = jax.jit(_benchmark_control)
 
 
 class BenchmarkController:

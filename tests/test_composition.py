@@ -168,6 +168,30 @@ def test_feasible_set_outside_jit_compiles_once(caplog):
     assert compiles == []
 
 
+def test_pure_controllers_outside_jit_compile_once(caplog):
+    """``new_control`` and ``benchmark_control`` called eagerly, state after state: compiled for
+    the first call only (``new_control``'s loops over fresh closures used to be compiled again on
+    every call, seconds each), and equal to the controller objects' commands."""
+    ctrl = dj.NewController(OBJ, PAIRS, obstacles=TABLE)
+    bench = dj.BenchmarkController(OBJ, dj.rope_edges(P), REST_POS, obstacles=TABLE)
+    rng = np.random.default_rng(5)
+    w = jnp.ones(P)
+
+    def both():
+        d = jnp.asarray(DESIRED + 0.01 * rng.standard_normal(DESIRED.shape))
+        q, _ = dj.new_control(ctrl.spec, STATE, d, w, jnp.zeros(12))
+        qb, _ = dj.benchmark_control(bench.spec, STATE, d, w)
+        np.testing.assert_allclose(q, ctrl(STATE, d)[0], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(qb, bench(STATE, d)[0], rtol=1e-12, atol=1e-15)
+
+    both()
+    with jax.log_compiles(True), caplog.at_level("WARNING", logger="jax"):
+        both()
+        both()
+    compiles = [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()]
+    assert compiles == []
+
+
 def test_changing_a_controller_returns_a_new_one():
     ctrl = dj.NewController(OBJ, PAIRS, obstacles=TABLE)
     with pytest.raises(AttributeError):
