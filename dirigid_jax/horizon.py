@@ -405,7 +405,19 @@ def rollout(
     unroll: int = 1,
 ) -> Rollout:
     """Roll the model forward over the plan (module docstring; pure, vmappable over plans).
-    ``unroll``: steps per iteration of the compiled loop (values change only by rounding)."""
+    ``unroll``: steps per iteration of the compiled loop (values change only by rounding).
+    One compiled program also when called outside ``jit`` (eagerly the step loop, a closure,
+    was compiled again on every call: 1.5-2 s for a 39-point rope over 10 steps)."""
+    return _rollout_jit(spec, state, raw_plan, h, unroll)
+
+
+def _rollout(
+    spec: NewControllerSpec,
+    state: ObjectState,
+    raw_plan: Float[Array, "H G 6"],
+    h: Any,
+    unroll: int = 1,
+) -> Rollout:
     dtype = state.points.dtype
     params = cast_floats(spec.params, dtype)
     grasp = spec.obj.grasp
@@ -438,6 +450,9 @@ def rollout(
     )
 
 
+_rollout_jit = jax.jit(_rollout, static_argnames=("unroll",))
+
+
 def watched_pairs(
     points: Float[Array, "P 3"], rest_distances: Float[Array, "P P"], k: int
 ) -> Int[Array, "K 2"]:
@@ -467,8 +482,9 @@ def plan_cost(
     pairs: Int[Array, "K 2"] | None = None,
 ) -> Float[Array, ""]:
     """The horizon objective of a raw plan (module docstring), in metres. ``pairs`` (K, 2)
-    restricts the stretching penalty to those pairs (:func:`watched_pairs`); None: all pairs."""
-    return _plan_cost_and_final_task(spec, settings, tc, state, raw_plan, pairs)[0]
+    restricts the stretching penalty to those pairs (:func:`watched_pairs`); None: all pairs.
+    One compiled program also when called outside ``jit``."""
+    return _plan_cost_jit(spec, settings, tc, state, raw_plan, pairs)
 
 
 def _plan_cost_and_final_task(
@@ -481,7 +497,7 @@ def _plan_cost_and_final_task(
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """:func:`plan_cost` and, beside it, the task cost after the last plan step."""
     h = settings.substeps * spec.settings.dt
-    ro = rollout(spec, state, raw_plan, h, resolved_unroll(settings))
+    ro = _rollout(spec, state, raw_plan, h, resolved_unroll(settings))
     horizon = raw_plan.shape[0]
     dtype = state.points.dtype
     w = jnp.arange(1, horizon + 1, dtype=dtype)
@@ -522,6 +538,20 @@ class HorizonInfo:
     iterations: int = static_field(default=0)
 
 
+def _plan_cost(
+    spec: NewControllerSpec,
+    settings: HorizonSettings,
+    tc: TaskCost,
+    state: ObjectState,
+    raw_plan: Array,
+    pairs: Array | None,
+) -> Array:
+    return _plan_cost_and_final_task(spec, settings, tc, state, raw_plan, pairs)[0]
+
+
+_plan_cost_jit = jax.jit(_plan_cost, static_argnames=("settings",))
+
+
 def plan(
     spec: NewControllerSpec,
     settings: HorizonSettings,
@@ -530,8 +560,20 @@ def plan(
     warm: Float[Array, "H G 6"],
     key: Array,
 ) -> tuple[Float[Array, "G 6"], Float[Array, "H G 6"], HorizonInfo]:
-    """One replanning call (pure; jit it): the command to execute now, the optimised raw plan
-    (for the next warm start) and a :class:`HorizonInfo`."""
+    """One replanning call (pure): the command to execute now, the optimised raw plan (for the
+    next warm start) and a :class:`HorizonInfo`. One compiled program also when called outside
+    ``jit`` (the one :class:`HorizonController` runs)."""
+    return _plan_jit(spec, settings, tc, state, warm, key)
+
+
+def _plan(
+    spec: NewControllerSpec,
+    settings: HorizonSettings,
+    tc: TaskCost,
+    state: ObjectState,
+    warm: Float[Array, "H G 6"],
+    key: Array,
+) -> tuple[Float[Array, "G 6"], Float[Array, "H G 6"], HorizonInfo]:
     import optax
 
     dtype = state.points.dtype
@@ -609,7 +651,7 @@ def plan(
     return cmd, x_best, info
 
 
-_plan_jit = jax.jit(plan, static_argnames=("settings",))
+_plan_jit = jax.jit(_plan, static_argnames=("settings",))
 
 
 def _shift(x: np.ndarray) -> np.ndarray:

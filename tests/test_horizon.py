@@ -158,6 +158,31 @@ def test_rollout_moves_held_points_rigidly_and_keeps_twists_feasible():
     np.testing.assert_allclose(zero.points[-1], state.points, atol=1e-15)
 
 
+def test_rollout_and_plan_cost_outside_jit_compile_once(caplog):
+    """Called eagerly plan after plan, the pure ``rollout`` and ``plan_cost`` compile for the first
+    call only (the rollout's step loop, a closure, used to be compiled again every call) and give
+    the values of the caller's own ``jit``."""
+    rng = np.random.default_rng(7)
+    ctrl, state = _rope(rng)
+    tc = hz.tracking_cost(state.points, 0.05 * rng.normal(size=(12, 3)))
+    s = hz.HorizonSettings(horizon=3, substeps=2)
+    own_rollout = jax.jit(lambda x: hz.rollout(ctrl.spec, state, x, 0.05).points)
+    own_cost = jax.jit(lambda x: hz.plan_cost(ctrl.spec, s, tc, state, x))
+
+    def both():  # equal up to rounding (h is an argument of one program, a constant of the other)
+        raw = jnp.asarray(0.05 * rng.normal(size=(3, 2, 6)))
+        got = hz.rollout(ctrl.spec, state, raw, 0.05).points
+        np.testing.assert_allclose(got, own_rollout(raw), rtol=1e-12, atol=1e-15)
+        cost = hz.plan_cost(ctrl.spec, s, tc, state, raw)
+        np.testing.assert_allclose(cost, own_cost(raw), rtol=1e-12)
+
+    both()
+    with jax.log_compiles(True), caplog.at_level("WARNING", logger="jax"):
+        both()
+        both()
+    assert [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()] == []
+
+
 def test_unrolled_rollout_equals_the_rolled_one_and_the_automatic_choice():
     rng = np.random.default_rng(2)
     ctrl, state = _rope(rng)
