@@ -145,6 +145,7 @@ def _not_differentiable_jvp(primals: Any, tangents: Any) -> Any:
     )
 
 
+@jax.jit
 def new_control(
     spec: NewControllerSpec,
     state: ObjectState,
@@ -166,19 +167,10 @@ def new_control(
         The command (G, 6) and a :class:`~dirigid_jax.results.ControlInfo`. An empty feasible
         set gives status ``INFEASIBLE`` and zero motion.
 
-    One compiled program also when called outside ``jit`` (eagerly, its loops over fresh
-    closures were traced and compiled again on every call: ~6.5 s per call for a 39-point rope).
+    Jitted, so one compiled program also when called outside ``jit`` (eagerly, its loops over
+    fresh closures were traced and compiled again on every call: ~6.5 s per call for a 39-point
+    rope); under a caller's ``jit`` or ``vmap`` it is inlined.
     """
-    return _new_control_jit(spec, state, desired, weights, warm_start)
-
-
-def _new_control(
-    spec: NewControllerSpec,
-    state: ObjectState,
-    desired: Float[Array, "P 3"],
-    weights: Float[Array, " P"],
-    warm_start: Float[Array, " n"],
-) -> tuple[Float[Array, "G 6"], ControlInfo]:
     state, desired, weights = _not_differentiable((state, desired, weights))
     dtype = state.points.dtype
     spec = dataclasses.replace(
@@ -227,9 +219,6 @@ def _new_control(
         max_violation=max_violation(x, c),
     )
     return x.reshape(-1, 6), info
-
-
-_new_control_jit = jax.jit(_new_control)
 
 
 def _motion(obj: DeformableObject, desired: Any, weights: Any) -> tuple[Any, Any]:
@@ -416,7 +405,7 @@ class NewController:
             x0 = np.zeros(6 * num_g, dtype=np.dtype(pd.dtype))
         else:
             x0 = _as_twist("warm_start", warm_start, num_g)
-        return _new_control_jit(self._spec, state, pd, w, x0)
+        return new_control(self._spec, state, pd, w, x0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -541,23 +530,15 @@ def clamp_weighted(
     return jnp.where(over[:, None], q * (vmax / jnp.where(over, n, 1.0))[:, None], q), over
 
 
+@jax.jit
 def benchmark_control(
     spec: BenchmarkSpec,
     state: ObjectState,
     desired: Float[Array, "P 3"],
     weights: Float[Array, " P"],
 ) -> tuple[Float[Array, "G 6"], BenchmarkInfo]:
-    """Berenson 2013 (pure; jit and vmap it). Returns the twist (G, 6) and the info. One
+    """Berenson 2013 (pure; vmap it). Returns the twist (G, 6) and the info. Jitted, so one
     compiled program also when called outside ``jit``."""
-    return _benchmark_control_jit(spec, state, desired, weights)
-
-
-def _benchmark_control(
-    spec: BenchmarkSpec,
-    state: ObjectState,
-    desired: Float[Array, "P 3"],
-    weights: Float[Array, " P"],
-) -> tuple[Float[Array, "G 6"], BenchmarkInfo]:
     dtype = state.points.dtype
     s = spec.settings
     params, obstacles, rest_lengths = cast_floats(
@@ -595,9 +576,6 @@ def _benchmark_control(
         status=jnp.where(ok, Status.SOLVED, Status.SOLVER_ERROR).astype(jnp.int32),
     )
     return jnp.where(ok, q, jnp.zeros_like(q)), info
-
-
-_benchmark_control_jit = jax.jit(_benchmark_control)
 
 
 class BenchmarkController:
@@ -663,4 +641,4 @@ class BenchmarkController:
         """Command (G, 6) and :class:`~dirigid_jax.results.BenchmarkInfo` for one step."""
         check_state(self.obj, state)
         pd, w = _motion(self.obj, desired_velocity, weights)
-        return _benchmark_control_jit(self._spec, state, pd, w)
+        return benchmark_control(self._spec, state, pd, w)

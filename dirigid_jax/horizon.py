@@ -36,6 +36,7 @@ with ``jax.value_and_grad`` through the rollout; all of it in one jit.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -473,6 +474,7 @@ def _soft_ratio(points: Array, rest: Array, pairs: Array, temperature: float) ->
     return temperature * jax.nn.logsumexp(ratio / temperature)
 
 
+@functools.partial(jax.jit, static_argnames=("settings",))
 def plan_cost(
     spec: NewControllerSpec,
     settings: HorizonSettings,
@@ -483,8 +485,8 @@ def plan_cost(
 ) -> Float[Array, ""]:
     """The horizon objective of a raw plan (module docstring), in metres. ``pairs`` (K, 2)
     restricts the stretching penalty to those pairs (:func:`watched_pairs`); None: all pairs.
-    One compiled program also when called outside ``jit``."""
-    return _plan_cost_jit(spec, settings, tc, state, raw_plan, pairs)
+    Jitted (``settings`` static), so one compiled program also when called outside ``jit``."""
+    return _plan_cost_and_final_task(spec, settings, tc, state, raw_plan, pairs)[0]
 
 
 def _plan_cost_and_final_task(
@@ -538,20 +540,7 @@ class HorizonInfo:
     iterations: int = static_field(default=0)
 
 
-def _plan_cost(
-    spec: NewControllerSpec,
-    settings: HorizonSettings,
-    tc: TaskCost,
-    state: ObjectState,
-    raw_plan: Array,
-    pairs: Array | None,
-) -> Array:
-    return _plan_cost_and_final_task(spec, settings, tc, state, raw_plan, pairs)[0]
-
-
-_plan_cost_jit = jax.jit(_plan_cost, static_argnames=("settings",))
-
-
+@functools.partial(jax.jit, static_argnames=("settings",))
 def plan(
     spec: NewControllerSpec,
     settings: HorizonSettings,
@@ -561,19 +550,8 @@ def plan(
     key: Array,
 ) -> tuple[Float[Array, "G 6"], Float[Array, "H G 6"], HorizonInfo]:
     """One replanning call (pure): the command to execute now, the optimised raw plan (for the
-    next warm start) and a :class:`HorizonInfo`. One compiled program also when called outside
-    ``jit`` (the one :class:`HorizonController` runs)."""
-    return _plan_jit(spec, settings, tc, state, warm, key)
-
-
-def _plan(
-    spec: NewControllerSpec,
-    settings: HorizonSettings,
-    tc: TaskCost,
-    state: ObjectState,
-    warm: Float[Array, "H G 6"],
-    key: Array,
-) -> tuple[Float[Array, "G 6"], Float[Array, "H G 6"], HorizonInfo]:
+    next warm start) and a :class:`HorizonInfo`. Jitted (``settings`` static), so one compiled
+    program also when called outside ``jit`` (the one :class:`HorizonController` runs)."""
     import optax
 
     dtype = state.points.dtype
@@ -649,9 +627,6 @@ def _plan(
         iterations=settings.iterations,
     )
     return cmd, x_best, info
-
-
-_plan_jit = jax.jit(_plan, static_argnames=("settings",))
 
 
 def _shift(x: np.ndarray) -> np.ndarray:
@@ -733,7 +708,7 @@ class HorizonController:
         else:
             tc = make_task_cost(self.task, state.points, s.candidates, s.temperature, self._grid)
         key = jax.random.fold_in(self._key, self._calls)
-        cmd, new_plan, info = _plan_jit(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
+        cmd, new_plan, info = plan(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
         cmd = _within_speed_bound(np.asarray(cmd, dtype=float), spec.settings)
         self._calls += 1
         self._plan = np.asarray(new_plan, dtype=float)

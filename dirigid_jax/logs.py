@@ -127,15 +127,12 @@ def load_log(path: str | Path) -> Log:
         raise ValueError(f"path: no log file at {p}")
     try:
         z = np.load(p, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        # EOFError: an empty file; BadZipFile: a damaged or non-zip file named .npz
-        raise ValueError(f"{p}: not a readable .npz log ({err or type(err).__name__})") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):  # a bare .npy array
-        raise ValueError(f"{p}: not a readable .npz log (one array, not an .npz archive)")
-    try:
+        if not isinstance(z, np.lib.npyio.NpzFile):  # a bare .npy array
+            raise ValueError("one array, not an .npz archive")
         with z:
             arrays = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        # EOFError: an empty file; BadZipFile: a damaged or non-zip file named .npz
         raise ValueError(f"{p}: not a readable .npz log ({err or type(err).__name__})") from None
     _check(arrays, str(p))
     desc = json.loads(str(arrays.pop("obstacles"))) if "obstacles" in arrays else []

@@ -1,7 +1,12 @@
-"""Random but reproducible configurations shared by the tests (built from the public API)."""
+"""Random but reproducible configurations shared by the tests (built from the public API), and
+a check that a block compiles nothing."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
+import jax
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -44,3 +49,13 @@ def cloth_case(rng: np.random.Generator, nx: int = 6, ny: int = 5, slack: float 
     pts = pts + 0.002 * rng.standard_normal(pts.shape)
     rot = random_rotations(rng, 2)
     return pts, rest, grasp, corners.copy(), rot
+
+
+@contextlib.contextmanager
+def compiles_nothing(caplog) -> Iterator[None]:
+    """Run the block with JAX's compile log on; then assert it logged no compilation."""
+    caplog.clear()
+    with jax.log_compiles(True), caplog.at_level("WARNING", logger="jax"):
+        yield
+    found = [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()]
+    assert found == [], found[:3]

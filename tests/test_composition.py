@@ -13,7 +13,7 @@ import pytest
 from jax.test_util import check_grads
 
 import dirigid_jax as dj
-from tests.helpers import rope_case
+from tests.helpers import compiles_nothing, rope_case
 
 P = 12
 REST_POS = dj.rope_rest_positions(P, 0.02)
@@ -160,12 +160,10 @@ def test_feasible_set_outside_jit_compiles_once(caplog):
 
     first = both(next(states()))
     assert bool(first[0].cone_active) and bool(first[1].cone_active)
-    with jax.log_compiles(True), caplog.at_level("WARNING", logger="jax"):
+    with compiles_nothing(caplog):
         for s in states():
             a, b = both(s)
             np.testing.assert_array_equal(a.cone_axis, b.cone_axis)
-    compiles = [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()]
-    assert compiles == []
 
 
 def test_pure_controllers_outside_jit_compile_once(caplog):
@@ -185,11 +183,9 @@ def test_pure_controllers_outside_jit_compile_once(caplog):
         np.testing.assert_allclose(qb, bench(STATE, d)[0], rtol=1e-12, atol=1e-15)
 
     both()
-    with jax.log_compiles(True), caplog.at_level("WARNING", logger="jax"):
+    with compiles_nothing(caplog):
         both()
         both()
-    compiles = [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()]
-    assert compiles == []
 
 
 def test_changing_a_controller_returns_a_new_one():

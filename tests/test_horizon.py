@@ -16,7 +16,7 @@ from dirigid_jax import horizon as hz
 from dirigid_jax import obstacles as ob
 from dirigid_jax.constraints import ConstraintSettings, build_constraints, max_violation
 from dirigid_jax.tasks import trilinear
-from tests.helpers import rope_case
+from tests.helpers import compiles_nothing, rope_case
 
 SETTINGS = ConstraintSettings(dt=0.01, dq_max=0.002, l_c=0.023, gamma_s=1.1, s_s=0.4)
 
@@ -177,10 +177,9 @@ def test_rollout_and_plan_cost_outside_jit_compile_once(caplog):
         np.testing.assert_allclose(cost, own_cost(raw), rtol=1e-12)
 
     both()
-    with jax.log_compiles(True), caplog.at_level("WARNING", logger="jax"):
+    with compiles_nothing(caplog):
         both()
         both()
-    assert [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()] == []
 
 
 def test_unrolled_rollout_equals_the_rolled_one_and_the_automatic_choice():
@@ -241,7 +240,7 @@ def test_plan_command_lies_in_the_feasible_set_and_lowers_the_cost():
     tc = _field_cost(rng, 12)
     s = hz.HorizonSettings(horizon=4, substeps=2, iterations=10, num_samples=8)
     for st in (state, stretched):
-        cmd, new_plan, info = hz._plan_jit(
+        cmd, new_plan, info = hz.plan(
             ctrl.spec, s, tc, st, jnp.zeros((4, 2, 6)), jax.random.PRNGKey(0)
         )
         c = build_constraints(
