@@ -1,0 +1,156 @@
+"""XLA's CPU code generators side by side: compile time and run time with and without
+``--xla_cpu_use_fusion_emitters=false`` (XLA's classic fusion emitters), both at XLA's default
+optimisation level, in one run.
+
+    python benchmarks/xla_cpu_flags.py --out FILE.json [--quick] [--rounds 2]
+
+XLA reads its flags once per process, so every configuration runs in a child process of its own
+(this script with ``--child``), and the configurations alternate (A B, B A, ...) over ``rounds``
+rounds so that the drift of a shared machine hits both alike. Each child times, from the settled
+start of the task scenes:
+
+* the horizon controller's replanning call (:class:`~dirigid_jax.horizon.HorizonController`,
+  default settings): the first call (tracing and compiling included) and the median of 10 more;
+* the new controller in the closed loop (:func:`~dirigid_jax.loop.paper_controller`): likewise;
+* batched scoring (:func:`dirigid_jax.scoring.score`, rope 39 with a table below it, float32,
+  2^16 candidates in chunks of 8192): candidates per second.
+
+The JSON gives every child's figures, the median per configuration, and the ratios (classic /
+default: below 1 means the classic emitters are faster). CPU only: on a GPU these flags do not
+apply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+CONFIGS = {"default": "", "classic_emitters": "--xla_cpu_use_fusion_emitters=false"}
+SCENES = ("rope-matching-zig-path", "cloth-covering-two-cylinders")
+
+
+def _timed_calls(fn: Any, repeats: int) -> dict[str, float]:
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return {"first_call_s": first, "ms_per_call_median": float(np.median(times) * 1e3)}
+
+
+def child(scenes: list[str]) -> dict[str, Any]:
+    """The figures of one configuration (this process's XLA_FLAGS)."""
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    import _timing
+    import scoring as scoring_bench
+
+    from dirigid_jax.experiments.paper_tasks import paper_task
+    from dirigid_jax.horizon import HorizonController, HorizonSettings
+    from dirigid_jax.loop import paper_controller
+    from dirigid_jax.scoring import score
+    from dirigid_jax.sim import make_scene
+
+    out: dict[str, Any] = {"xla_flags": os.environ.get("XLA_FLAGS", ""), "scenes": {}}
+    for name in scenes:
+        scene = make_scene(name)
+        task = paper_task(scene)
+        obs = scene.reset()
+        state = scene.object_state(obs)
+        desired, weights = task.desired_motion(obs.points)
+        new = paper_controller("new", scene)
+        horizon = HorizonController(new.controller, task, HorizonSettings())  # type: ignore[attr-defined]
+        out["scenes"][name] = {
+            "horizon": _timed_calls(lambda: horizon(state, desired, weights, obs), 10),
+            "new_controller": _timed_calls(lambda: new(state, desired, weights, obs), 10),
+        }
+    _, _, _, problem, _ = scoring_bench.case("rope", np.dtype(np.float32), True)
+    cands = jnp.asarray(0.15 * np.random.default_rng(1).standard_normal((1 << 16, 2, 6)), "float32")
+    t0 = time.perf_counter()
+    jax.block_until_ready(score(problem, cands, chunk=8192))
+    first = time.perf_counter() - t0
+    t = _timing.median_seconds(lambda: score(problem, cands, chunk=8192), 7)
+    out["scoring_rope39_table_float32"] = {"first_call_s": first, "candidates_per_s": (1 << 16) / t}
+    return out
+
+
+def _leaves(d: dict[str, Any], prefix: str = "") -> dict[str, float]:
+    flat: dict[str, float] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            flat.update(_leaves(v, f"{prefix}{k}."))
+        elif isinstance(v, (int, float)):
+            flat[f"{prefix}{k}"] = float(v)
+    return flat
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="output JSON")
+    ap.add_argument("--quick", action="store_true", help="one round, the rope scene only")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating rounds (default 2)")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--scenes", nargs="+", default=list(SCENES), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        Path(args.out).write_text(json.dumps(child(args.scenes)))
+        return 0
+    if args.rounds < 1:
+        ap.error("--rounds: expected an integer >= 1")
+    import _timing
+
+    rounds = 1 if args.quick else args.rounds
+    scenes = SCENES[:1] if args.quick else SCENES
+    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in CONFIGS}
+    order = list(CONFIGS)
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(rounds):
+            for label in order if r % 2 == 0 else order[::-1]:
+                path = os.path.join(tmp, f"{label}-{r}.json")
+                flags = f"{os.environ.get('XLA_FLAGS', '')} {CONFIGS[label]}".strip()
+                env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+                cmd = [sys.executable, __file__, "--child", "--out", path, "--scenes", *scenes]
+                subprocess.run(cmd, env=env, check=True)
+                runs[label].append(json.loads(Path(path).read_text()))
+                print(f"round {r + 1}/{rounds} {label}: done", flush=True)
+    medians = {
+        label: {k: float(np.median([_leaves(run)[k] for run in rs])) for k in _leaves(rs[0])}
+        for label, rs in runs.items()
+    }
+    ratios = {
+        k: medians["classic_emitters"][k] / medians["default"][k]
+        for k in medians["default"]
+        if medians["default"][k] > 0
+    }
+    for k, v in ratios.items():
+        print(f"{k}: classic / default = {v:.2f}")
+    payload = {
+        "machine": _timing.machine(),
+        "configs": CONFIGS,
+        "rounds": rounds,
+        "runs": runs,
+        "medians": medians,
+        "ratios_classic_over_default": ratios,
+    }
+    _timing.write_json(args.out, payload)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
