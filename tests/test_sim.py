@@ -73,6 +73,10 @@ def test_scene_starts_at_rest_and_runs(name, arms):
     assert obs.points.shape == (s.num_points, 3)
     assert obs.gripper_rot.shape == (s.num_grippers, 3, 3)
     assert isinstance(s.object_state(obs), dj.ObjectState)
+    # The health's gripper penetration is minus the nearest obstacle's signed distance; the
+    # reference is the obstacles' own JAX sdf (the health check computes it in NumPy).
+    want = [-min(float(p.sdf(x)) for p in s.obstacles) for x in obs.gripper_pos]
+    np.testing.assert_allclose(obs.health.gripper_penetration, want, rtol=0, atol=1e-12)
 
 
 def test_rope_buckles_under_an_axial_push():

@@ -38,7 +38,7 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -222,6 +222,7 @@ class Scene:
         self.substeps = round(CONTROL_DT / self.physics_dt)
         self.obstacles = tuple(ob.as_primitives(config.obstacles))
         self.model_obstacles = tuple(inflate(p, config.obj.radius) for p in self.obstacles)
+        self._obstacles_np = _numpy_primitives(self.obstacles)
         self.rest_positions = config.obj.rest_positions()
         self.rest_distances = config.obj.rest_distances()
         self.edges = config.obj.edges()
@@ -632,7 +633,7 @@ class Scene:
         for g, held in enumerate(self._held):
             want = pos[g] + self._held_offsets[g] @ rot[g].T
             err = max(err, float(np.linalg.norm(points[held] - want, axis=1).max()))
-        dist = _min_distance(self.obstacles, pos)
+        dist = _min_distance(self._obstacles_np, pos)
         pen = -dist  # > 0: the gripper centre is inside an obstacle
         counts = self._warning_counts()
         new = counts - self._warnings
@@ -830,7 +831,25 @@ def _model_hash(model: mujoco.MjModel, scene: Scene, version: str) -> str:
     return h.hexdigest()[:16]
 
 
-def _min_distance(prims: tuple[Any, ...], x: np.ndarray) -> np.ndarray:
+class _NumpyPrimitive(NamedTuple):
+    """A primitive's type and its fields as host (NumPy) arrays, read once: the health check
+    runs every control step, and reading a JAX array's value costs a transfer each time."""
+
+    kind: type
+    f: dict[str, np.ndarray]
+
+
+def _numpy_primitives(prims: tuple[Any, ...]) -> tuple[_NumpyPrimitive, ...]:
+    return tuple(
+        _NumpyPrimitive(
+            type(p),
+            {k.name: np.asarray(getattr(p, k.name), dtype=float) for k in dataclasses.fields(p)},
+        )
+        for p in prims
+    )
+
+
+def _min_distance(prims: tuple[_NumpyPrimitive, ...], x: np.ndarray) -> np.ndarray:
     """Signed distance (m) of each point (N, 3) to the nearest obstacle (NumPy; inf if none)."""
     out = np.full(len(x), np.inf)
     for p in prims:
@@ -838,26 +857,27 @@ def _min_distance(prims: tuple[Any, ...], x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _sdf_numpy(p: Any, x: np.ndarray) -> np.ndarray:
+def _sdf_numpy(p: _NumpyPrimitive, x: np.ndarray) -> np.ndarray:
     """The primitives' signed distances in NumPy (the same formulas as dirigid_jax.obstacles)."""
-    if isinstance(p, ob.Sphere):
-        return np.linalg.norm(x - np.asarray(p.center), axis=1) - float(p.radius)
-    if isinstance(p, ob.Plane):
-        return (x - np.asarray(p.point)) @ np.asarray(p.normal)
-    if isinstance(p, ob.Box):
-        local = (x - np.asarray(p.center)) @ np.asarray(p.rotation)
-        q = np.abs(local) - np.asarray(p.half_extents)
+    f = p.f
+    if p.kind is ob.Sphere:
+        return np.linalg.norm(x - f["center"], axis=1) - float(f["radius"])
+    if p.kind is ob.Plane:
+        return (x - f["point"]) @ f["normal"]
+    if p.kind is ob.Box:
+        local = (x - f["center"]) @ f["rotation"]
+        q = np.abs(local) - f["half_extents"]
         return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
-    if isinstance(p, ob.Capsule):
-        a, b = np.asarray(p.a), np.asarray(p.b)
+    if p.kind is ob.Capsule:
+        a, b = f["a"], f["b"]
         w = b - a
         t = np.clip((x - a) @ w / max(float(w @ w), 1e-300), 0.0, 1.0)
-        return np.linalg.norm(x - (a + t[:, None] * w), axis=1) - float(p.radius)
-    if isinstance(p, ob.Cylinder):
-        m = x - np.asarray(p.center)
-        axis = np.asarray(p.axis)
+        return np.linalg.norm(x - (a + t[:, None] * w), axis=1) - float(f["radius"])
+    if p.kind is ob.Cylinder:
+        m = x - f["center"]
+        axis = f["axis"]
         s = m @ axis
         rho = np.linalg.norm(m - s[:, None] * axis, axis=1)
-        d = np.stack([rho - float(p.radius), np.abs(s) - float(p.half_length)], axis=1)
+        d = np.stack([rho - float(f["radius"]), np.abs(s) - float(f["half_length"])], axis=1)
         return np.minimum(d.max(axis=1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=1)
-    raise ValueError(f"unsupported primitive {type(p).__name__}")
+    raise ValueError(f"unsupported primitive {p.kind.__name__}")
