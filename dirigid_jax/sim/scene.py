@@ -238,6 +238,10 @@ class Scene:
         self._held_offsets = [
             (init[h] - gp[g]) @ self._initial_gripper_rot[g] for g, h in enumerate(self._held)
         ]
+        # The same, flattened over the grippers (the grasp error of every step in one pass).
+        self._held_all = np.concatenate(self._held)
+        self._held_owner = np.concatenate([np.full(len(h), g) for g, h in enumerate(self._held)])
+        self._held_offsets_all = np.concatenate(self._held_offsets)
         self._build()
         self._gamma_fn = jax.jit(stretch_ratio_core)
         self._rest_j = jnp.asarray(self.rest_distances)
@@ -629,10 +633,10 @@ class Scene:
 
     def _health(self, points: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> Health:
         gamma = self.stretch_ratio(points)
-        err = 0.0
-        for g, held in enumerate(self._held):
-            want = pos[g] + self._held_offsets[g] @ rot[g].T
-            err = max(err, float(np.linalg.norm(points[held] - want, axis=1).max()))
+        owner = self._held_owner
+        want = pos[owner] + np.einsum("nj,nij->ni", self._held_offsets_all, rot[owner])
+        gap = np.linalg.norm(points[self._held_all] - want, axis=1)
+        err = float(gap.max()) if gap.size else 0.0
         dist = _min_distance(self._obstacles_np, pos)
         pen = -dist  # > 0: the gripper centre is inside an obstacle
         counts = self._warning_counts()
