@@ -708,20 +708,23 @@ class HorizonController:
         else:
             tc = make_task_cost(self.task, state.points, s.candidates, s.temperature, self._grid)
         key = jax.random.fold_in(self._key, self._calls)
-        cmd, new_plan, info = plan(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
+        out = plan(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
+        # One device-to-host transfer for the command, the plan and the info's scalars (on a
+        # GPU each separate read is a synchronisation of its own).
+        cmd, new_plan, host = jax.device_get(out)
         cmd = _within_speed_bound(np.asarray(cmd, dtype=float), spec.settings)
         self._calls += 1
         self._plan = np.asarray(new_plan, dtype=float)
         if self._calls % s.substeps == 0:
             self._plan = _shift(self._plan)
-        self.last_info = info
+        self.last_info = out[2]
         return cmd, {
-            "status": int(info.status),
+            "status": int(host.status),
             "iterations": s.iterations,
             "model_evals": (s.num_samples + 2 + 2 * s.iterations + 1) * s.horizon,
-            "objective_start": float(info.cost_start),
-            "objective_end": float(info.cost_end),
+            "objective_start": float(host.cost_start),
+            "objective_end": float(host.cost_end),
             "iteration_cap": False,
-            "stretching_active": bool(info.stretching_active),
-            "nonfinite_gradients": int(info.nonfinite_gradients),
+            "stretching_active": bool(host.stretching_active),
+            "nonfinite_gradients": int(host.nonfinite_gradients),
         }

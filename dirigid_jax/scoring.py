@@ -232,18 +232,43 @@ def problem_core(
     )
 
 
-def _chunk(problem: ScoringProblem, twists: Array) -> tuple[Array, Array]:
+def _elementwise_kernel() -> bool:
+    """Whether :func:`score` builds its small contractions from broadcast multiply-adds (on a
+    GPU or TPU, the default backend at trace time) or from matrix products (on the CPU).
+
+    Elementwise, the whole chunk fuses into a few kernels: on one H200 (f32, rope 39,
+    2^22 candidates) 1.08e9 candidates/s against 9.1e8 with the matrix products, 3.6e8 against
+    2.5e8 with a table under the rope (64k chunks), cloth 30 x 50 8.0e7 against 6.3e7. Both
+    compute the same sums in a different order (equal to rounding)."""
+    return jax.default_backend() != "cpu"
+
+
+def _contract(a: Array, m: Array, elementwise: bool) -> Array:
+    """``a @ m`` for a (C, K) by (K, P) product with a small K (twist components)."""
+    if not elementwise:
+        return a @ m
+    acc = a[:, 0:1] * m[0][None, :]
+    for j in range(1, m.shape[0]):
+        acc = acc + a[:, j : j + 1] * m[j][None, :]
+    return acc
+
+
+def _chunk(
+    problem: ScoringProblem, twists: Array, elementwise: bool = False
+) -> tuple[Array, Array]:
     """Objective and largest violation of a chunk of candidates (C, G, 6), vectorised over the
     chunk. Velocities stay as three (C, P) component arrays (x, y, z): a trailing axis of 3
-    defeats the CPU's vector units, and the components fuse into a few elementwise loops."""
+    defeats the CPU's vector units, and the components fuse into a few elementwise loops.
+    ``elementwise``: see :func:`_elementwise_kernel`."""
     pr = problem
     num_g = pr.rho.shape[0]
     omega = twists[:, :, 3:].reshape(twists.shape[0], 3 * num_g)
-    comps = [omega @ pr.rot_map[k] for k in range(3)]  # rotational part, 3 x (C, P)
+    # rotational part, 3 x (C, P)
+    comps = [_contract(omega, pr.rot_map[k], elementwise) for k in range(3)]
     for g in range(num_g):
         vg = twists[:, g, :3]
         nv = safe_norm(vg)
-        dots = vg @ pr.dhat[g].T  # (C, P)
+        dots = _contract(vg, pr.dhat[g].T, elementwise)  # (C, P)
         ok = pr.dvalid[g][None, :] & (nv > DIRECTION_EPS)[:, None]
         cos = jnp.where(ok, dots / jnp.where(nv > 0, nv, 1.0)[:, None], 1.0)
         a = pr.trans[g][None, :] * jnp.exp(pr.k_g * pr.rho[g][None, :] * (cos - 1.0))
@@ -274,7 +299,8 @@ def _score_core(problem: ScoringProblem, candidates: Array, chunk: int) -> Score
         [candidates, jnp.zeros((pad, *candidates.shape[1:]), candidates.dtype)]
     )
     blocks = padded.reshape(-1, chunk, *candidates.shape[1:])
-    obj, viol = jax.lax.map(lambda b: _chunk(problem, b), blocks)
+    ew = _elementwise_kernel()
+    obj, viol = jax.lax.map(lambda b: _chunk(problem, b, ew), blocks)
     obj, viol = obj.reshape(-1)[:n], viol.reshape(-1)[:n]
     return _best(obj, viol)
 
@@ -356,7 +382,8 @@ def _sharded_fn(mesh: Any, chunk: int) -> Any:
         pad_l = (-cands.shape[0]) % ch
         padded = jnp.concatenate([cands, jnp.zeros((pad_l, *cands.shape[1:]), cands.dtype)])
         blocks = padded.reshape(-1, ch, *cands.shape[1:])
-        o, v = jax.lax.map(lambda b: _chunk(pr, b), blocks)
+        ew = _elementwise_kernel()
+        o, v = jax.lax.map(lambda b: _chunk(pr, b, ew), blocks)
         return o.reshape(-1)[: cands.shape[0]], v.reshape(-1)[: cands.shape[0]]
 
     return jax.jit(
