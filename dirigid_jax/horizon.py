@@ -708,16 +708,16 @@ class HorizonController:
         else:
             tc = make_task_cost(self.task, state.points, s.candidates, s.temperature, self._grid)
         key = jax.random.fold_in(self._key, self._calls)
-        out = plan(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
+        cmd, new_plan, info = plan(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
         # One device-to-host transfer for the command, the plan and the info's scalars (on a
         # GPU each separate read is a synchronisation of its own).
-        cmd, new_plan, host = jax.device_get(out)
+        cmd, new_plan, host = jax.device_get((cmd, new_plan, info))
         cmd = _within_speed_bound(np.asarray(cmd, dtype=float), spec.settings)
         self._calls += 1
         self._plan = np.asarray(new_plan, dtype=float)
         if self._calls % s.substeps == 0:
             self._plan = _shift(self._plan)
-        self.last_info = out[2]
+        self.last_info = info
         return cmd, {
             "status": int(host.status),
             "iterations": s.iterations,

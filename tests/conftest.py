@@ -18,7 +18,7 @@ import tempfile
 #
 # XLA's newer CPU fusion emitters compile slowly: with ``--xla_cpu_use_fusion_emitters=false`` the
 # horizon plan (rope-matching-zig-path) compiles in 7.7-9.0 s instead of 16-20 s and the default
-# run took 449 s of pytest instead of 580 s (one run each, minutes apart, stop 24). The classic
+# run took 449 s of pytest instead of 580 s (one run each, minutes apart, 2 cores). The classic
 # emitters are IEEE too. XLA aborts the process on a flag it does not know, so the flag is added
 # only if a child process accepts it (a later jaxlib may drop it); xdist workers inherit the result.
 _FAST_COMPILE = "--xla_backend_optimization_level=0"
