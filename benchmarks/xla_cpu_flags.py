@@ -1,6 +1,7 @@
-"""XLA's CPU code generators side by side: compile time and run time with and without
-``--xla_cpu_use_fusion_emitters=false`` (XLA's classic fusion emitters), both at XLA's default
-optimisation level, in one run.
+"""XLA's CPU code generators side by side: compile and run time, default against classic emitters.
+
+With and without ``--xla_cpu_use_fusion_emitters=false`` (XLA's classic fusion emitters), both at
+XLA's default optimisation level, in one run.
 
     python benchmarks/xla_cpu_flags.py --out FILE.json [--quick] [--rounds 2]
 
