@@ -36,6 +36,7 @@ with ``jax.value_and_grad`` through the rollout; all of it in one jit.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
@@ -284,29 +285,40 @@ def make_task_cost(
     ``candidates`` object points nearest to the cover point by the task's correspondence
     distance now. ``grid`` (from :func:`dirigid_jax.tasks.field_grid`) may be passed to reuse it.
     """
+    template = _task_cost_template(task, np.asarray(points).shape[0], temperature, grid)
+    cand = _task_candidates(task, points, candidates)
+    return dataclasses.replace(template, candidates=jnp.asarray(cand, dtype=jnp.int32))
+
+
+def _task_cost_template(task: Any, num_p: int, temperature: float, grid: Any) -> TaskCost:
+    """Everything of :func:`make_task_cost` but the candidates (which depend on the points):
+    device arrays that a controller builds once instead of once per call."""
     s = task.spec
-    p = np.asarray(points, dtype=float)
-    num_c = s.num_cover
-    k = min(int(candidates), p.shape[0])
-    if s.correspondence == FIXED:
-        cand = np.arange(num_c)[:, None]
-    else:
-        cand = _nearest_k(task.correspondence_distances(p), k)
     use_field = s.correspondence != DIRECT
     if use_field:
         g = field_grid(task, fill="extend") if grid is None else grid
     else:
-        g = np.zeros((num_c, 1, 1, 1), dtype=np.float32)
+        g = np.zeros((s.num_cover, 1, 1, 1), dtype=np.float32)
     return TaskCost(
         grid=g if isinstance(g, jax.Array) else jnp.asarray(g),
         origin=jnp.asarray(task.graph.origin),
         targets=jnp.asarray(s.cover),
-        candidates=jnp.asarray(cand, dtype=jnp.int32),
-        **_empty(p.shape[0]),
+        candidates=jnp.zeros((s.num_cover, 1), jnp.int32),
+        **_empty(num_p),
         step=float(task.graph.step),
         temperature=float(temperature),
         mode=FIELD if use_field else DIRECT_MODE,
     )
+
+
+def _task_candidates(task: Any, points: Any, candidates: int) -> np.ndarray:
+    """(C, K) int32: the candidate object points of every cover point (:func:`make_task_cost`)."""
+    s = task.spec
+    p = np.asarray(points, dtype=float)
+    if s.correspondence == FIXED:
+        return np.arange(s.num_cover, dtype=np.int32)[:, None]
+    k = min(int(candidates), p.shape[0])
+    return _nearest_k(task.correspondence_distances(p), k).astype(np.int32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -646,6 +658,32 @@ def _within_speed_bound(cmd: np.ndarray, settings: Any) -> np.ndarray:
     return cmd * scale[:, None]
 
 
+def _as_input(x: Any, dtype: Any) -> Any:
+    """``x`` in ``dtype`` for the compiled call: host values stay on the host (NumPy, cast
+    there, moved with the call), JAX arrays stay where they are."""
+    if isinstance(x, jax.Array):
+        return jnp.asarray(x, dtype)
+    return np.asarray(x, dtype=np.dtype(dtype))
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _replan(
+    spec: NewControllerSpec,
+    settings: HorizonSettings,
+    tc: TaskCost,
+    points: Array,
+    gripper_pos: Array,
+    gripper_rot: Array,
+    warm: Array,
+    key: Array,
+    calls: Any,
+) -> tuple[Array, Array, HorizonInfo]:
+    """:func:`plan` at a state given as arrays, with the call's key ``fold_in(key, calls)``:
+    the controller's one compiled call per replanning step."""
+    state = ObjectState(points=points, gripper_pos=gripper_pos, gripper_rot=gripper_rot)
+    return plan(spec, settings, tc, state, warm, jax.random.fold_in(key, calls))
+
+
 class HorizonController:
     """The receding-horizon controller in the closed loop (a ``LoopController``).
 
@@ -655,7 +693,7 @@ class HorizonController:
     the desired velocities passed to each call, :func:`tracking_cost`). Each call
     builds the :class:`TaskCost` at the current points, replans (warm start: the previous plan,
     shifted by one plan step every ``substeps`` calls) and returns the command with a dict for
-    the log.
+    the log; ``last_info`` keeps the last call's :class:`HorizonInfo` (host values).
     """
 
     def __init__(
@@ -681,11 +719,21 @@ class HorizonController:
         self._plan = np.zeros((self.settings.horizon, g, 6))
         self._key = jax.random.PRNGKey(_checks.integer_setting("seed", seed, 0))
         self._calls = 0
+        self._template_key: tuple[int, float] | None = None
+        self._template_cost: TaskCost | None = None
         self.last_info: HorizonInfo | None = None
 
     def reset(self) -> None:
         self._plan[:] = 0.0
         self._calls = 0
+
+    def _template(self, num_p: int) -> TaskCost:
+        """The task cost's arrays that do not change between calls, built once (on the device)."""
+        key = (num_p, float(self.settings.temperature))
+        if self._template_cost is None or self._template_key != key:
+            self._template_cost = _task_cost_template(self.task, num_p, key[1], self._grid)
+            self._template_key = key
+        return self._template_cost
 
     def __call__(
         self, state: ObjectState, desired: Any = None, weights: Any = None, obs: Any = None
@@ -696,28 +744,31 @@ class HorizonController:
         dt = jnp.float32 if s.precision == "float32" else jnp.float64
         if dt == jnp.float64 and jnp.asarray(0.0, jnp.float64).dtype != jnp.float64:
             raise ValueError("precision: 'float64' needs jax_enable_x64")
-        state = ObjectState(
-            points=jnp.asarray(state.points, dt),
-            gripper_pos=jnp.asarray(state.gripper_pos, dt),
-            gripper_rot=jnp.asarray(state.gripper_rot, dt),
+        # Host arrays go into the one compiled call as they are (moved with its dispatch, the
+        # key derived inside it): eager conversions, zeros and fold_in were each a device
+        # operation of their own, and on a GPU each a launch or a transfer.
+        points, pos, rot = (
+            _as_input(x, dt) for x in (state.points, state.gripper_pos, state.gripper_rot)
         )
         if self.task is None:
             if desired is None:
                 raise ValueError("desired: a horizon controller without a task needs it")
-            tc = tracking_cost(state.points, desired, weights)
+            tc = tracking_cost(jnp.asarray(points), desired, weights)
         else:
-            tc = make_task_cost(self.task, state.points, s.candidates, s.temperature, self._grid)
-        key = jax.random.fold_in(self._key, self._calls)
-        cmd, new_plan, info = plan(spec, s, tc, state, jnp.asarray(self._plan, dt), key)
+            # The candidates are searched at the points in the plan's precision.
+            cand = _task_candidates(self.task, points, s.candidates)
+            tc = dataclasses.replace(self._template(points.shape[0]), candidates=cand)
+        warm = _as_input(self._plan, dt)
+        out = _replan(spec, s, tc, points, pos, rot, warm, self._key, self._calls)
         # One device-to-host transfer for the command, the plan and the info's scalars (on a
         # GPU each separate read is a synchronisation of its own).
-        cmd, new_plan, host = jax.device_get((cmd, new_plan, info))
+        cmd, new_plan, host = jax.device_get(out)
         cmd = _within_speed_bound(np.asarray(cmd, dtype=float), spec.settings)
         self._calls += 1
         self._plan = np.asarray(new_plan, dtype=float)
         if self._calls % s.substeps == 0:
             self._plan = _shift(self._plan)
-        self.last_info = info
+        self.last_info = host
         return cmd, {
             "status": int(host.status),
             "iterations": s.iterations,

@@ -274,3 +274,55 @@ def test_horizon_controller_bad_input():
         h(state, np.zeros((3, 3)))
     cmd, info = h(state, 0.05 * np.ones((12, 3)))
     assert cmd.shape == (2, 6) and info["status"] in (0, 1) and info["nonfinite_gradients"] == 0
+
+
+def test_horizon_controller_call_is_the_plan_at_its_state():
+    """The controller's one compiled call (host arrays in, key folded inside) gives exactly
+    what :func:`horizon.plan` gives at the state in the plan's precision, for host and JAX
+    inputs, call after call (the warm start carried over)."""
+    from dirigid_jax.tasks import DISTANCE, Task, TaskSpec
+
+    rng = np.random.default_rng(7)
+    ctrl, state = _rope(rng)
+    cover = np.asarray(state.points)[[3, 6, 9]] + np.array([0.0, 0.05, 0.02])
+    spec = TaskSpec(
+        name="test-horizon-call",
+        cover=cover,
+        normals=np.tile([0.0, 0.0, 1.0], (3, 1)),
+        correspondence=DISTANCE,
+        grid_step=0.04,
+        workspace=((-0.1, -0.15, -0.1), (0.35, 0.15, 0.15)),
+        distance_to_normal=0.01,
+        along_normal=0.02,
+        done_threshold=0.01,
+        scale_factor=10.0,
+        max_time=1.0,
+    )
+    task = Task(spec, ctrl.obstacles)
+    s = hz.HorizonSettings(horizon=2, substeps=1, iterations=2, num_samples=2, candidates=3)
+    host_state = dj.ObjectState.create(
+        np.asarray(state.points), np.asarray(state.gripper_pos), np.asarray(state.gripper_rot)
+    )
+    h = hz.HorizonController(ctrl, task, s, seed=3)
+    h_jax = hz.HorizonController(ctrl, task, s, seed=3)
+    f32 = dj.ObjectState(
+        points=jnp.asarray(state.points, jnp.float32),
+        gripper_pos=jnp.asarray(state.gripper_pos, jnp.float32),
+        gripper_rot=jnp.asarray(state.gripper_rot, jnp.float32),
+    )
+    warm = jnp.zeros((2, 2, 6), jnp.float32)
+    for k in range(2):
+        cmd, info = h(host_state)
+        cmd_jax, _ = h_jax(state)
+        tc = hz.make_task_cost(task, f32.points, s.candidates, s.temperature)
+        key = jax.random.fold_in(jax.random.PRNGKey(3), k)
+        ref_cmd, ref_plan, ref_info = hz.plan(ctrl.spec, s, tc, f32, warm, key)
+        np.testing.assert_array_equal(cmd, cmd_jax)
+        np.testing.assert_array_equal(
+            cmd, hz._within_speed_bound(np.asarray(ref_cmd, float), ctrl.spec.settings)
+        )
+        ref_plan = hz._shift(np.asarray(ref_plan, float))  # substeps = 1: shifted every call
+        np.testing.assert_array_equal(h._plan, ref_plan)
+        assert info["objective_end"] == float(ref_info.cost_end)
+        assert h.last_info is not None and float(h.last_info.cost_end) == info["objective_end"]
+        warm = jnp.asarray(ref_plan, jnp.float32)
