@@ -115,8 +115,11 @@ class _MatplotlibCanvas:
             self.points = self.ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=4, c="tab:blue")
             self.grippers = self.ax.scatter(g[:, 0], g[:, 1], g[:, 2], s=30, c="tab:red")
         else:
-            self.points._offsets3d = (p[:, 0], p[:, 1], p[:, 2])
-            self.grippers._offsets3d = (g[:, 0], g[:, 1], g[:, 2])
+            # Matplotlib's public route to new 3-D scatter data: the x-y offsets, then the z
+            # positions along "z" (which rebuild the 3-D offsets from them).
+            for artist, x in ((self.points, p), (self.grippers, g)):
+                artist.set_offsets(x[:, :2])
+                artist.set_3d_properties(x[:, 2], "z")
         c = p.mean(axis=0)
         for f, k in ((self.ax.set_xlim, 0), (self.ax.set_ylim, 1), (self.ax.set_zlim, 2)):
             f(c[k] - 0.5, c[k] + 0.5)
