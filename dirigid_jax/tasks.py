@@ -45,6 +45,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from jaxtyping import Array, Float
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from dirigid_jax import _checks
 from dirigid_jax import obstacles as ob
@@ -67,14 +68,10 @@ FIELD_VERSION = "1"
 
 def _pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(a), len(b)) Euclidean distances between rows of two (n, 3) arrays: the same values
-    as ``np.linalg.norm(a[:, None] - b[None], axis=-1)`` to the last bit (the same sum order),
-    in half the time (no (n, m, 3) temporary and no reduction over its short last axis)."""
-    d = a[:, None, 0] - b[None, :, 0]
-    sq = d * d
-    for k in (1, 2):
-        d = a[:, None, k] - b[None, :, k]
-        sq += d * d
-    return np.sqrt(sq)
+    as ``np.linalg.norm(a[:, None] - b[None], axis=-1)`` to the last bit (SciPy's ``cdist``
+    sums the squared differences in the same order; a test holds it to that), several times
+    faster (no (n, m, 3) temporary, one compiled loop)."""
+    return cdist(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
 
 
 @dataclass(frozen=True)
@@ -330,8 +327,10 @@ class Task:
         if s.correspondence == DIRECT:
             return euclid
         cells, link = self.graph.nearest(p)
-        graph = self.dist[:, cells] + link[None, :]
-        return np.where(euclid <= SQRT2 * s.grid_step, euclid, graph)
+        out = self.dist[:, cells].astype(float)  # the graph distance, in place: no temporaries
+        out += link[None, :]
+        np.copyto(out, euclid, where=euclid <= SQRT2 * s.grid_step)
+        return out
 
     def _graph_distance(self, cover: np.ndarray, p: np.ndarray, idx: np.ndarray) -> np.ndarray:
         x = p[idx]
