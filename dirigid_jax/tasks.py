@@ -295,10 +295,19 @@ class Task:
         """(C,) bool: cover points with an object point near their normal line."""
         p = np.asarray(points, dtype=float)
         s = self.spec
-        rel = p[None, :, :] - s.cover[:, None, :]  # (C, P, 3)
-        along = np.einsum("cpk,ck->cp", rel, s.normals)
-        perp = np.linalg.norm(rel - along[..., None] * s.normals[:, None, :], axis=-1)
-        return np.any((perp <= s.distance_to_normal) & (np.abs(along) <= s.along_normal), axis=1)
+        n = s.normals
+        # Per coordinate (no (C, P, 3) temporaries), the perpendicular distance only for the
+        # pairs within ``along_normal`` along the normal: the same sums in the same order as
+        # the plain (C, P, 3) formula, so the same flags to the last bit (a test compares).
+        rel = [p[None, :, k] - s.cover[:, None, k] for k in range(3)]  # 3 x (C, P)
+        along = rel[0] * n[:, 0:1] + rel[1] * n[:, 1:2] + rel[2] * n[:, 2:3]
+        ci, pi = np.nonzero(np.abs(along) <= s.along_normal)
+        a = along[ci, pi]
+        q = [rel[k][ci, pi] - a * n[ci, k] for k in range(3)]
+        perp = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+        out = np.zeros(s.num_cover, dtype=bool)
+        out[ci[perp <= s.distance_to_normal]] = True
+        return out
 
     def correspondence(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
         """For every cover point: its object point and the correspondence distance (m)."""

@@ -232,3 +232,27 @@ def test_nearest_k_equals_the_first_k_of_a_full_sort():
     tied = np.round(d * 5) / 5  # many exact ties: the k smallest values, nearest first
     got = _nearest_k(tied, 6)
     assert np.array_equal(np.take_along_axis(tied, got, 1), np.sort(tied, axis=1)[:, :6])
+
+
+def test_covered_and_correspondence_distances_equal_the_plain_formulas_to_the_last_bit():
+    """The per-coordinate covered test and the in-place distance merge give the flags and
+    distances of the plain (C, P, 3) formulas exactly (the experiments' numbers rest on it)."""
+    rng = np.random.default_rng(11)
+    cover = rng.uniform(-0.25, 0.25, (40, 3))
+    normals = rng.normal(size=(40, 3))
+    t = Task(_spec(cover=cover, normals=normals, name="test-covered-plain"), BOX)
+    s = t.spec
+    for k in range(6):
+        pts = rng.uniform(-0.3, 0.3, (120, 3))
+        if k % 2:  # many points right at the cover points: flags of both values
+            pts[:60] = cover[rng.integers(0, 40, 60)] + rng.normal(size=(60, 3)) * 0.01
+        rel = pts[None, :, :] - s.cover[:, None, :]
+        along = np.einsum("cpk,ck->cp", rel, s.normals)
+        perp = np.linalg.norm(rel - along[..., None] * s.normals[:, None, :], axis=-1)
+        flags = np.any((perp <= s.distance_to_normal) & (np.abs(along) <= s.along_normal), axis=1)
+        assert np.array_equal(t.covered(pts), flags)
+        assert k % 2 == 0 or flags.any()
+        euclid = np.linalg.norm(s.cover[:, None, :] - pts[None, :, :], axis=-1)
+        cells, link = t.graph.nearest(pts)
+        plain = np.where(euclid <= np.sqrt(2) * s.grid_step, euclid, t.dist[:, cells] + link)
+        assert np.array_equal(t.correspondence_distances(pts), plain)
