@@ -234,6 +234,21 @@ class Task:
         self._cover_node, self._cover_link = self.graph.nearest(spec.cover)
         self.dist = self._fields(obstacles)  # (C, N) float32: Dijkstra distance to cover point
         self._neighbours = self._neighbour_table()
+        # The last points' correspondence and covered flags (a closed-loop step asks for them
+        # three times: the logged error, the desired motion, the done test).
+        self._memo_key: tuple[Any, bytes] | None = None
+        self._memo: dict[str, Any] = {}
+
+    def _memoised(self, name: str, points: Any, fn: Any) -> Any:
+        """``fn(points)`` (float64), computed once for the same points in a row (values
+        compared exactly)."""
+        p = np.asarray(points, dtype=float)
+        key = (p.shape, p.tobytes())
+        if self._memo_key != key:
+            self._memo_key, self._memo = key, {}
+        if name not in self._memo:
+            self._memo[name] = fn(p)
+        return self._memo[name]
 
     # -- fields ------------------------------------------------------------------------------
 
@@ -293,7 +308,9 @@ class Task:
 
     def covered(self, points: Any) -> np.ndarray:
         """(C,) bool: cover points with an object point near their normal line."""
-        p = np.asarray(points, dtype=float)
+        return self._memoised("covered", points, self._covered).copy()
+
+    def _covered(self, p: np.ndarray) -> np.ndarray:
         s = self.spec
         n = s.normals
         # Per coordinate (no (C, P, 3) temporaries), the perpendicular distance only for the
@@ -311,7 +328,10 @@ class Task:
 
     def correspondence(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
         """For every cover point: its object point and the correspondence distance (m)."""
-        p = np.asarray(points, dtype=float)
+        idx, dist = self._memoised("correspondence", points, self._correspondence)
+        return idx.copy(), dist.copy()
+
+    def _correspondence(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = self.spec
         num_c = s.num_cover
         if s.correspondence == FIXED:

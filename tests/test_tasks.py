@@ -256,3 +256,35 @@ def test_covered_and_correspondence_distances_equal_the_plain_formulas_to_the_la
         cells, link = t.graph.nearest(pts)
         plain = np.where(euclid <= np.sqrt(2) * s.grid_step, euclid, t.dist[:, cells] + link)
         assert np.array_equal(t.correspondence_distances(pts), plain)
+
+
+def test_task_keeps_the_last_points_results_without_sharing_them():
+    """The closed loop asks three times per step for the same points: computed once, returned
+    as copies (a caller's change does not reach the next call), recomputed for new points."""
+    t = Task(_spec(name="test-memo"), BOX)
+    rng = np.random.default_rng(12)
+    pts = rng.uniform(-0.3, 0.3, (30, 3))
+    pts[0] = t.spec.cover[1] + [0.0, 0.0, 0.005]  # cover point 1 covered
+    calls = {"covered": 0, "correspondence": 0}
+    for name in calls:
+        inner = getattr(t, f"_{name}")
+
+        def counted(p, inner=inner, name=name):
+            calls[name] += 1
+            return inner(p)
+
+        setattr(t, f"_{name}", counted)
+    cov, (idx, dist) = t.covered(pts), t.correspondence(pts)
+    err = t.error(pts)
+    t.desired_motion(pts)
+    assert t.done(pts) == (err < t.spec.done_threshold)
+    assert calls == {"covered": 1, "correspondence": 1}
+    cov[:] = False
+    idx[:] = -1
+    dist[:] = np.nan
+    assert t.covered(pts)[1] and np.all(t.correspondence(pts)[0] >= 0) and t.error(pts) == err
+    moved = pts.copy()
+    moved[0] += 0.2  # no longer at cover point 1
+    assert not t.covered(moved)[1]
+    assert calls == {"covered": 2, "correspondence": 1}
+    assert t.covered(pts)[1] and calls["covered"] == 3
