@@ -236,19 +236,21 @@ class Task:
         self._neighbours = self._neighbour_table()
         # The last points' correspondence and covered flags (a closed-loop step asks for them
         # three times: the logged error, the desired motion, the done test).
-        self._memo_key: tuple[Any, bytes] | None = None
-        self._memo: dict[str, Any] = {}
+        self._memo: tuple[Any, dict[str, Any]] = (None, {})
 
     def _memoised(self, name: str, points: Any, fn: Any) -> Any:
         """``fn(points)`` (float64), computed once for the same points in a row (values
-        compared exactly)."""
+        compared exactly). The key and its results are one tuple, replaced whole: callers in
+        several threads can only lose a cached value, never read another points' one."""
         p = np.asarray(points, dtype=float)
         key = (p.shape, p.tobytes())
-        if self._memo_key != key:
-            self._memo_key, self._memo = key, {}
-        if name not in self._memo:
-            self._memo[name] = fn(p)
-        return self._memo[name]
+        memo_key, store = self._memo
+        if memo_key != key:
+            store = {}
+            self._memo = (key, store)
+        if name not in store:
+            store[name] = fn(p)
+        return store[name]
 
     # -- fields ------------------------------------------------------------------------------
 

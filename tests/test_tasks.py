@@ -288,3 +288,23 @@ def test_task_keeps_the_last_points_results_without_sharing_them():
     assert not t.covered(moved)[1]
     assert calls == {"covered": 2, "correspondence": 1}
     assert t.covered(pts)[1] and calls["covered"] == 3
+
+
+def test_task_results_stay_right_when_threads_share_a_task():
+    from concurrent.futures import ThreadPoolExecutor
+
+    t = Task(_spec(name="test-memo"), BOX)
+    rng = np.random.default_rng(13)
+    sets = [rng.uniform(-0.3, 0.3, (25, 3)) for _ in range(4)]
+    for k, pts in enumerate(sets):
+        pts[k] = t.spec.cover[k % 2] + [0.0, 0.0, 0.004]
+    expected = [(t.covered(p), t.correspondence(p)[1], t.error(p)) for p in sets]
+
+    def check(i: int) -> bool:
+        k = i % len(sets)
+        cov, (_, dist), err = t.covered(sets[k]), t.correspondence(sets[k]), t.error(sets[k])
+        e = expected[k]
+        return np.array_equal(cov, e[0]) and np.array_equal(dist, e[1]) and err == e[2]
+
+    with ThreadPoolExecutor(4) as pool:
+        assert all(pool.map(check, range(400)))
