@@ -719,21 +719,25 @@ class HorizonController:
         self._plan = np.zeros((self.settings.horizon, g, 6))
         self._key = jax.random.PRNGKey(_checks.integer_setting("seed", seed, 0))
         self._calls = 0
-        self._template_key: tuple[int, float] | None = None
-        self._template_cost: TaskCost | None = None
+        self._template: tuple[float, TaskCost] | None = None  # (temperature, its cost)
         self.last_info: HorizonInfo | None = None
 
     def reset(self) -> None:
         self._plan[:] = 0.0
         self._calls = 0
 
-    def _template(self, num_p: int) -> TaskCost:
-        """The task cost's arrays that do not change between calls, built once (on the device)."""
-        key = (num_p, float(self.settings.temperature))
-        if self._template_cost is None or self._template_key != key:
-            self._template_cost = _task_cost_template(self.task, num_p, key[1], self._grid)
-            self._template_key = key
-        return self._template_cost
+    def _task_cost(self, points: Any) -> TaskCost:
+        """The task cost at ``points``: the arrays that do not change between calls built once
+        (on the device; again only if ``settings.temperature`` changes), the candidates now."""
+        temperature = float(self.settings.temperature)
+        if self._template is None or self._template[0] != temperature:
+            num_p = self.controller.obj.rest_distances.shape[0]
+            self._template = (
+                temperature,
+                _task_cost_template(self.task, num_p, temperature, self._grid),
+            )
+        cand = _task_candidates(self.task, points, self.settings.candidates)
+        return dataclasses.replace(self._template[1], candidates=cand)
 
     def __call__(
         self, state: ObjectState, desired: Any = None, weights: Any = None, obs: Any = None
@@ -755,9 +759,7 @@ class HorizonController:
                 raise ValueError("desired: a horizon controller without a task needs it")
             tc = tracking_cost(jnp.asarray(points), desired, weights)
         else:
-            # The candidates are searched at the points in the plan's precision.
-            cand = _task_candidates(self.task, points, s.candidates)
-            tc = dataclasses.replace(self._template(points.shape[0]), candidates=cand)
+            tc = self._task_cost(points)  # candidates searched in the plan's precision
         warm = _as_input(self._plan, dt)
         out = _replan(spec, s, tc, points, pos, rot, warm, self._key, self._calls)
         # One device-to-host transfer for the command, the plan and the info's scalars (on a

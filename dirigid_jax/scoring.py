@@ -254,13 +254,15 @@ def _contract(a: Array, m: Array, elementwise: bool) -> Array:
 
 
 def _chunk(
-    problem: ScoringProblem, twists: Array, elementwise: bool = False
+    problem: ScoringProblem, twists: Array, elementwise: bool | None = None
 ) -> tuple[Array, Array]:
     """Objective and largest violation of a chunk of candidates (C, G, 6), vectorised over the
     chunk. Velocities stay as three (C, P) component arrays (x, y, z): a trailing axis of 3
     defeats the CPU's vector units, and the components fuse into a few elementwise loops.
-    ``elementwise``: see :func:`_elementwise_kernel`."""
+    ``elementwise``: see :func:`_elementwise_kernel` (None: its choice for this backend)."""
     pr = problem
+    if elementwise is None:
+        elementwise = _elementwise_kernel()
     num_g = pr.rho.shape[0]
     omega = twists[:, :, 3:].reshape(twists.shape[0], 3 * num_g)
     # rotational part, 3 x (C, P)
@@ -299,8 +301,7 @@ def _score_core(problem: ScoringProblem, candidates: Array, chunk: int) -> Score
         [candidates, jnp.zeros((pad, *candidates.shape[1:]), candidates.dtype)]
     )
     blocks = padded.reshape(-1, chunk, *candidates.shape[1:])
-    ew = _elementwise_kernel()
-    obj, viol = jax.lax.map(lambda b: _chunk(problem, b, ew), blocks)
+    obj, viol = jax.lax.map(lambda b: _chunk(problem, b), blocks)
     obj, viol = obj.reshape(-1)[:n], viol.reshape(-1)[:n]
     return _best(obj, viol)
 
@@ -382,8 +383,7 @@ def _sharded_fn(mesh: Any, chunk: int) -> Any:
         pad_l = (-cands.shape[0]) % ch
         padded = jnp.concatenate([cands, jnp.zeros((pad_l, *cands.shape[1:]), cands.dtype)])
         blocks = padded.reshape(-1, ch, *cands.shape[1:])
-        ew = _elementwise_kernel()
-        o, v = jax.lax.map(lambda b: _chunk(pr, b, ew), blocks)
+        o, v = jax.lax.map(lambda b: _chunk(pr, b), blocks)
         return o.reshape(-1)[: cands.shape[0]], v.reshape(-1)[: cands.shape[0]]
 
     return jax.jit(

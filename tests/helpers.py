@@ -59,3 +59,26 @@ def compiles_nothing(caplog) -> Iterator[None]:
         yield
     found = [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()]
     assert found == [], found[:3]
+
+
+def task_spec(corr: str = "distance", cover=None, **kw):
+    """A small coverage task's spec (two cover points unless ``cover`` is given, normals along
+    z, a 5 cm grid in a 0.6 x 0.6 x 0.4 m box); keyword arguments override any field."""
+    from dirigid_jax.tasks import TaskSpec
+
+    cover = np.array([[0.2, 0.0, 0.0], [0.0, 0.2, 0.05]]) if cover is None else cover
+    args = dict(
+        name=f"test-{corr}",
+        cover=cover,
+        normals=np.tile([0.0, 0.0, 1.0], (len(cover), 1)),
+        correspondence=corr,
+        grid_step=0.05,
+        workspace=((-0.3, -0.3, -0.2), (0.3, 0.3, 0.2)),
+        distance_to_normal=0.01,
+        along_normal=0.02,
+        done_threshold=0.05,
+        scale_factor=10.0,
+        max_time=1.0,
+    )
+    args.update(kw)
+    return TaskSpec(**args)

@@ -16,7 +16,7 @@ from dirigid_jax import horizon as hz
 from dirigid_jax import obstacles as ob
 from dirigid_jax.constraints import ConstraintSettings, build_constraints, max_violation
 from dirigid_jax.tasks import trilinear
-from tests.helpers import compiles_nothing, rope_case
+from tests.helpers import compiles_nothing, rope_case, task_spec
 
 SETTINGS = ConstraintSettings(dt=0.01, dq_max=0.002, l_c=0.023, gamma_s=1.1, s_s=0.4)
 
@@ -280,23 +280,17 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
     """The controller's one compiled call (host arrays in, key folded inside) gives exactly
     what :func:`horizon.plan` gives at the state in the plan's precision, for host and JAX
     inputs, call after call (the warm start carried over)."""
-    from dirigid_jax.tasks import DISTANCE, Task, TaskSpec
+    from dirigid_jax.tasks import Task
 
     rng = np.random.default_rng(7)
     ctrl, state = _rope(rng)
     cover = np.asarray(state.points)[[3, 6, 9]] + np.array([0.0, 0.05, 0.02])
-    spec = TaskSpec(
-        name="test-horizon-call",
+    spec = task_spec(
         cover=cover,
-        normals=np.tile([0.0, 0.0, 1.0], (3, 1)),
-        correspondence=DISTANCE,
+        name="test-horizon-call",
         grid_step=0.04,
         workspace=((-0.1, -0.15, -0.1), (0.35, 0.15, 0.15)),
-        distance_to_normal=0.01,
-        along_normal=0.02,
         done_threshold=0.01,
-        scale_factor=10.0,
-        max_time=1.0,
     )
     task = Task(spec, ctrl.obstacles)
     s = hz.HorizonSettings(horizon=2, substeps=1, iterations=2, num_samples=2, candidates=3)

@@ -12,28 +12,14 @@ from jax.test_util import check_grads
 
 from dirigid_jax import obstacles as ob
 from dirigid_jax.logs import Log, load_log, save_log
-from dirigid_jax.tasks import DIRECT, DISTANCE, FIXED, Task, TaskSpec, field_grid, trilinear
+from dirigid_jax.tasks import DIRECT, DISTANCE, FIXED, Task, field_grid, trilinear
+from tests.helpers import task_spec
 
 BOX = ob.Box([0.0, 0.0, 0.0], [0.1, 0.1, 0.1])
 
 
 def _spec(corr=DISTANCE, cover=None, **kw):
-    cover = np.array([[0.2, 0.0, 0.0], [0.0, 0.2, 0.05]]) if cover is None else cover
-    args = dict(
-        name=f"test-{corr}",
-        cover=cover,
-        normals=np.tile([0.0, 0.0, 1.0], (len(cover), 1)),
-        correspondence=corr,
-        grid_step=0.05,
-        workspace=((-0.3, -0.3, -0.2), (0.3, 0.3, 0.2)),
-        distance_to_normal=0.01,
-        along_normal=0.02,
-        done_threshold=0.05,
-        scale_factor=10.0,
-        max_time=1.0,
-    )
-    args.update(kw)
-    return TaskSpec(**args)
+    return task_spec(corr, cover, **kw)
 
 
 def test_graph_nodes_avoid_obstacles_and_edges_are_26_connected():
