@@ -8,7 +8,9 @@ below the object: the obstacle projection runs on all points) and without obstac
 (and float64 for the rope). For each N: :func:`dirigid_jax.scoring.score` (objective,
 violations, best feasible) in one jitted call, and -- up to the N whose (N, P, 3) output fits in
 memory -- :func:`dirigid_jax.batch_predict` (velocities only) for comparison. Every timing
-blocks on the result; figures are medians of repeated calls.
+blocks on the result; figures are medians of repeated calls. ``kernels``: per case, both chunk
+kernels of :func:`~dirigid_jax.scoring.score` (``"fused"``, the GPU's default, and ``"cpu"``)
+sampled in alternation at one N (2^16 on the CPU, 2^20 on a GPU), and their ratio.
 
 The arithmetic bound: the device's measured float32 matrix-product rate (a large GEMM, the most
 a device can do) divided by :func:`dirigid_jax.scoring.arithmetic_flops` per candidate -- an
@@ -30,7 +32,7 @@ import _timing
 
 import dirigid_jax as dj
 from dirigid_jax import obstacles as ob
-from dirigid_jax.scoring import arithmetic_flops, make_problem, score
+from dirigid_jax.scoring import KERNELS, arithmetic_flops, make_problem, score
 
 
 def gemm_flops(dtype: jnp.dtype) -> float:
@@ -125,6 +127,23 @@ def run(args: argparse.Namespace) -> dict:
                         ),
                         flush=True,
                     )
+                n_k = min(max_n, 1 << 20 if gpu else 1 << 16) if not quick else ns[-1]
+                cands = jnp.asarray(0.15 * rng.standard_normal((n_k, 2, 6)), dtype)
+                chunk = 8192 if not gpu else min(n_k, 1 << 16)
+                fa, fb = (
+                    (lambda k=k: score(problem, cands, chunk=chunk, kernel=k)) for k in KERNELS
+                )
+                ta, tb = _timing.paired_samples(fa, fb, 3 if quick else 7)
+                row["kernels"] = {
+                    "n": n_k,
+                    "chunk": chunk,
+                    **{
+                        f"{k}_candidates_per_s": n_k / float(np.median(t))
+                        for k, t in zip(KERNELS, (ta, tb), strict=True)
+                    },
+                    f"{KERNELS[1]}_over_{KERNELS[0]}": float(np.median(ta) / np.median(tb)),
+                }
+                print(f"  kernels at N={n_k}: {row['kernels']}", flush=True)
                 best = max(r["candidates_per_s"] for r in row["score"])
                 row["best_candidates_per_s"] = best
                 row["fraction_of_bound"] = best / row["bound_candidates_per_s"]

@@ -42,6 +42,7 @@ from dirigid_jax.obstacles import as_primitives, point_terms, project_given
 
 __all__ = [
     "FEASIBLE_TOL",
+    "KERNELS",
     "Scores",
     "ScoringProblem",
     "arithmetic_flops",
@@ -232,19 +233,20 @@ def problem_core(
     )
 
 
-def _elementwise_kernel() -> bool:
-    """Whether :func:`score` builds its small contractions from broadcast multiply-adds (on a
-    GPU or TPU, the default backend at trace time) or from matrix products (on the CPU).
-
-    Elementwise, the whole chunk fuses into a few kernels: on one H200 (f32, rope 39,
-    2^22 candidates) 1.08e9 candidates/s against 9.1e8 with the matrix products, 3.6e8 against
-    2.5e8 with a table under the rope (64k chunks), cloth 30 x 50 8.0e7 against 6.3e7. Both
-    compute the same sums in a different order (equal to rounding)."""
-    return jax.default_backend() != "cpu"
+KERNELS = ("fused", "cpu")
 
 
-def _contract(a: Array, m: Array, elementwise: bool) -> Array:
-    """``a @ m`` for a (C, K) by (K, P) product with a small K (twist components)."""
+def _default_kernel() -> str:
+    """The :func:`_chunk` kernel for the default backend at trace time: ``"fused"`` on a GPU
+    or TPU, ``"cpu"`` on the CPU (both compute the same sums in a different order: equal to
+    rounding, and each tested against the controller's objective)."""
+    return "cpu" if jax.default_backend() == "cpu" else "fused"
+
+
+def _contract(a: Array, m: Array, elementwise: bool = True) -> Array:
+    """``a @ m`` for a (C, K) by (K, P) product with a small K (twist components), written as K
+    broadcast multiply-adds (``elementwise``; they fuse with what follows) or as a matrix
+    product."""
     if not elementwise:
         return a @ m
     acc = a[:, 0:1] * m[0][None, :]
@@ -253,20 +255,14 @@ def _contract(a: Array, m: Array, elementwise: bool) -> Array:
     return acc
 
 
-def _chunk(
-    problem: ScoringProblem, twists: Array, elementwise: bool | None = None
-) -> tuple[Array, Array]:
-    """Objective and largest violation of a chunk of candidates (C, G, 6), vectorised over the
-    chunk. Velocities stay as three (C, P) component arrays (x, y, z): a trailing axis of 3
-    defeats the CPU's vector units, and the components fuse into a few elementwise loops.
-    ``elementwise``: see :func:`_elementwise_kernel` (None: its choice for this backend)."""
+def _velocities(problem: ScoringProblem, twists: Array, elementwise: bool) -> list[Array]:
+    """The model's point velocities (Eq. 1 without the projection) of a chunk of candidates
+    (C, G, 6), as three (C, P) component arrays (x, y, z): a trailing axis of 3 defeats the
+    CPU's vector units, and the components fuse into a few elementwise loops."""
     pr = problem
-    if elementwise is None:
-        elementwise = _elementwise_kernel()
     num_g = pr.rho.shape[0]
     omega = twists[:, :, 3:].reshape(twists.shape[0], 3 * num_g)
-    # rotational part, 3 x (C, P)
-    comps = [_contract(omega, pr.rot_map[k], elementwise) for k in range(3)]
+    comps = [_contract(omega, pr.rot_map[k], elementwise) for k in range(3)]  # rotational part
     for g in range(num_g):
         vg = twists[:, g, :3]
         nv = safe_norm(vg)
@@ -275,25 +271,76 @@ def _chunk(
         cos = jnp.where(ok, dots / jnp.where(nv > 0, nv, 1.0)[:, None], 1.0)
         a = pr.trans[g][None, :] * jnp.exp(pr.k_g * pr.rho[g][None, :] * (cos - 1.0))
         comps = [comps[k] + a * vg[:, k : k + 1] for k in range(3)]
-    e2 = sum(
-        jnp.sum(pr.far_weights[None, :] * (comps[k] - pr.desired[None, :, k]) ** 2, axis=1)
-        for k in range(3)
-    )
+    return comps
+
+
+def _sum3(xs: list[Array]) -> Array:
+    """x + y + z of the three components, in that order."""
+    return xs[0] + xs[1] + xs[2]
+
+
+def _chunk(
+    problem: ScoringProblem, twists: Array, kernel: str | None = None
+) -> tuple[Array, Array]:
+    """Objective and largest violation of a chunk of candidates (C, G, 6), vectorised over the
+    chunk. ``kernel`` (None: :func:`_default_kernel`):
+
+    * ``"fused"`` (GPU, TPU): weighted sums per component and the constraints' maximum as
+      reductions, the projection on (C, K, 3) vectors; a chunk fuses into a few kernels;
+    * ``"cpu"``: the squared errors summed over the components, then weighted over the points
+      by one matrix-vector product; the constraints' maximum as pairwise ``maximum``; the
+      projection on (3, C, K) component arrays. XLA's CPU reductions over short axes are slow:
+      this scored rope 39 (float32, no obstacles) 1.9-2.0x and cloth 30 x 50 1.6-2.2x faster
+      (docs/library.md).
+    """
+    pr = problem
+    if kernel is None:
+        kernel = _default_kernel()
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
+    cpu = kernel == "cpu"
+    comps = _velocities(pr, twists, elementwise=True)
+    if cpu:
+        e2 = _sum3([(comps[k] - pr.desired[None, :, k]) ** 2 for k in range(3)]) @ pr.far_weights
+    else:
+        e2 = _sum3(
+            [
+                jnp.sum(pr.far_weights[None, :] * (comps[k] - pr.desired[None, :, k]) ** 2, axis=1)
+                for k in range(3)
+            ]
+        )
     if pr.obstacles and pr.near.shape[0]:
         # Eq. 9 on the points within reach only; the rest of the objective used far_weights.
         idx = jnp.maximum(pr.near, 0)
-        pd = jnp.stack([comps[k][:, idx] for k in range(3)], axis=-1)  # (C, K, 3)
-        one = jax.vmap(project_given, in_axes=(None, 0, 0, None, 0, 0))
-        proj = jax.vmap(one, in_axes=(None, None, 0, None, None, None))(
-            pr.obstacles, pr.points[idx], pd, pr.dt, pr.near_inside, pr.near_normal
-        )
         w_near = jnp.where(pr.near >= 0, pr.weights[idx], 0.0)
-        e2 = e2 + jnp.sum(w_near[None, :] * jnp.sum((proj - pr.desired[idx][None]) ** 2, -1), 1)
-    viol = jax.vmap(lambda t: jnp.max(violations(t.reshape(-1), pr.constraints)))(twists)
+        if cpu:
+            pd = jnp.stack([comps[k][:, idx] for k in range(3)])  # (3, C, K)
+            one = jax.vmap(project_given, in_axes=(None, 1, 1, None, 0, 1), out_axes=1)
+            proj = jax.vmap(one, in_axes=(None, None, 1, None, None, None), out_axes=1)(
+                pr.obstacles, pr.points[idx].T, pd, pr.dt, pr.near_inside, pr.near_normal.T
+            )
+            d_near = pr.desired[idx].T
+            e2 = e2 + _sum3([(proj[k] - d_near[k][None, :]) ** 2 for k in range(3)]) @ w_near
+        else:
+            pd = jnp.stack([comps[k][:, idx] for k in range(3)], axis=-1)  # (C, K, 3)
+            one = jax.vmap(project_given, in_axes=(None, 0, 0, None, 0, 0))
+            proj = jax.vmap(one, in_axes=(None, None, 0, None, None, None))(
+                pr.obstacles, pr.points[idx], pd, pr.dt, pr.near_inside, pr.near_normal
+            )
+            sq = jnp.sum((proj - pr.desired[idx][None]) ** 2, -1)
+            e2 = e2 + jnp.sum(w_near[None, :] * sq, 1)
+    flat = twists.reshape(twists.shape[0], -1)
+    if cpu:
+        each = jax.vmap(violations, in_axes=(0, None))(flat, pr.constraints)  # (C, K)
+        viol = functools.reduce(jnp.maximum, [each[:, k] for k in range(each.shape[1])])
+    else:
+        viol = jax.vmap(lambda t: jnp.max(violations(t, pr.constraints)))(flat)
     return jnp.sqrt(jnp.maximum(e2, 0.0)), viol
 
 
-def _score_core(problem: ScoringProblem, candidates: Array, chunk: int) -> Scores:
+def _score_core(
+    problem: ScoringProblem, candidates: Array, chunk: int, kernel: str | None = None
+) -> Scores:
     n = candidates.shape[0]
     chunk = max(1, min(chunk, n))
     pad = (-n) % chunk
@@ -301,7 +348,7 @@ def _score_core(problem: ScoringProblem, candidates: Array, chunk: int) -> Score
         [candidates, jnp.zeros((pad, *candidates.shape[1:]), candidates.dtype)]
     )
     blocks = padded.reshape(-1, chunk, *candidates.shape[1:])
-    obj, viol = jax.lax.map(lambda b: _chunk(problem, b), blocks)
+    obj, viol = jax.lax.map(lambda b: _chunk(problem, b, kernel), blocks)
     obj, viol = obj.reshape(-1)[:n], viol.reshape(-1)[:n]
     return _best(obj, viol)
 
@@ -320,7 +367,7 @@ def _best(obj: Array, viol: Array) -> Scores:
     )
 
 
-_score_jit = jax.jit(_score_core, static_argnames=("chunk",))
+_score_jit = jax.jit(_score_core, static_argnames=("chunk", "kernel"))
 # One compiled program instead of ~150 operations dispatched (and on first use compiled) one by
 # one: a fresh process's first make_problem took 8.3 s that way, its later calls 0.22 s.
 _problem_core_jit = jax.jit(problem_core)
@@ -337,13 +384,20 @@ def _candidates(problem: ScoringProblem, candidates: Any) -> Any:
     return jnp.asarray(c, problem.points.dtype)
 
 
-def score(problem: ScoringProblem, candidates: Any, chunk: int = 8192) -> Scores:
-    """Score N candidate twists (N, G, 6) (or (N, 6G)) in one jitted call (see the module)."""
+def score(
+    problem: ScoringProblem, candidates: Any, chunk: int = 8192, kernel: str | None = None
+) -> Scores:
+    """Score N candidate twists (N, G, 6) (or (N, 6G)) in one jitted call (see the module).
+
+    ``kernel``: how a chunk is evaluated, ``"fused"`` (the default on a GPU or TPU) or
+    ``"cpu"`` (the default on the CPU); both give the same scores to rounding."""
     if not isinstance(problem, ScoringProblem):
         raise ValueError(f"problem: expected a ScoringProblem, got {type(problem).__name__}")
+    if kernel is not None and kernel not in KERNELS:
+        raise ValueError(f"kernel: expected None or one of {KERNELS}, got {kernel!r}")
     c = _candidates(problem, candidates)
     ch = _checks.integer_setting("chunk", chunk, 1)
-    return _score_jit(problem, c, chunk=ch)
+    return _score_jit(problem, c, chunk=ch, kernel=kernel)
 
 
 def score_sharded(

@@ -77,20 +77,24 @@ def test_batch_scores_equal_objective_and_violations_one_by_one(stretch, obstacl
     assert bool(c.cone_active) == (stretch > 1.1)
 
 
+@pytest.mark.parametrize("kernel", scoring.KERNELS)
 @pytest.mark.parametrize("obstacles", [True, False])
-def test_elementwise_kernel_equals_the_objective_one_by_one(obstacles):
-    # The GPU's kernel (broadcast multiply-adds instead of small matrix products), run here on
-    # the CPU against the controller's own objective, as the CPU kernel is above.
+def test_each_kernel_equals_the_objective_one_by_one(obstacles, kernel):
+    # Both chunk kernels run here on the CPU -- the GPU's ("fused": reductions, (C, K, 3)
+    # projection) and the CPU's (matrix-vector sums, pairwise maximum, (3, C, K) projection) --
+    # against the controller's own objective and the plain constraint functions.
     rng = np.random.default_rng(7 + obstacles)
     ctrl, state, desired, weights = _rope_problem(rng, 1.25, obstacles)
     problem = make_problem(ctrl.spec, state, desired, weights)
     cands = _candidates(rng, 2, 37, scale=0.15)
-    obj, viol = jax.jit(lambda b: scoring._chunk(problem, b, True))(jnp.asarray(cands))
+    obj, viol = jax.jit(lambda b: scoring._chunk(problem, b, kernel))(jnp.asarray(cands))
     e = _objectives(ctrl, state, desired, weights, cands)
     np.testing.assert_allclose(obj, e, rtol=1e-12, atol=1e-14)
     mv = jax.vmap(lambda x: max_violation(x.reshape(-1), problem.constraints))(jnp.asarray(cands))
     np.testing.assert_allclose(viol, mv, atol=1e-15)
-    assert not scoring._elementwise_kernel()  # the CPU keeps the matrix products
+    assert scoring._default_kernel() == "cpu"
+    with pytest.raises(ValueError, match="kernel: expected one of"):
+        scoring._chunk(problem, jnp.asarray(cands), "gpu")
 
 
 def test_objective_near_obstacles_equals_full_projection_inside_the_ball():
