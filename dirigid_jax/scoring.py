@@ -243,30 +243,28 @@ def _default_kernel() -> str:
     return "cpu" if jax.default_backend() == "cpu" else "fused"
 
 
-def _contract(a: Array, m: Array, elementwise: bool = True) -> Array:
+def _contract(a: Array, m: Array) -> Array:
     """``a @ m`` for a (C, K) by (K, P) product with a small K (twist components), written as K
-    broadcast multiply-adds (``elementwise``; they fuse with what follows) or as a matrix
-    product."""
-    if not elementwise:
-        return a @ m
+    broadcast multiply-adds, which fuse with what follows. (As matrix products: slower on the
+    GPU, and in the CPU kernel faster only for rope 39 over a table, by 1.15-1.2x.)"""
     acc = a[:, 0:1] * m[0][None, :]
     for j in range(1, m.shape[0]):
         acc = acc + a[:, j : j + 1] * m[j][None, :]
     return acc
 
 
-def _velocities(problem: ScoringProblem, twists: Array, elementwise: bool) -> list[Array]:
+def _velocities(problem: ScoringProblem, twists: Array) -> list[Array]:
     """The model's point velocities (Eq. 1 without the projection) of a chunk of candidates
     (C, G, 6), as three (C, P) component arrays (x, y, z): a trailing axis of 3 defeats the
     CPU's vector units, and the components fuse into a few elementwise loops."""
     pr = problem
     num_g = pr.rho.shape[0]
     omega = twists[:, :, 3:].reshape(twists.shape[0], 3 * num_g)
-    comps = [_contract(omega, pr.rot_map[k], elementwise) for k in range(3)]  # rotational part
+    comps = [_contract(omega, pr.rot_map[k]) for k in range(3)]  # rotational part
     for g in range(num_g):
         vg = twists[:, g, :3]
         nv = safe_norm(vg)
-        dots = _contract(vg, pr.dhat[g].T, elementwise)  # (C, P)
+        dots = _contract(vg, pr.dhat[g].T)  # (C, P)
         ok = pr.dvalid[g][None, :] & (nv > DIRECTION_EPS)[:, None]
         cos = jnp.where(ok, dots / jnp.where(nv > 0, nv, 1.0)[:, None], 1.0)
         a = pr.trans[g][None, :] * jnp.exp(pr.k_g * pr.rho[g][None, :] * (cos - 1.0))
@@ -290,8 +288,9 @@ def _chunk(
     * ``"cpu"``: the squared errors summed over the components, then weighted over the points
       by one matrix-vector product; the constraints' maximum as pairwise ``maximum``; the
       projection on (3, C, K) component arrays. XLA's CPU reductions over short axes are slow:
-      this scored rope 39 (float32, no obstacles) 1.9-2.0x and cloth 30 x 50 1.6-2.2x faster
-      (docs/library.md).
+      against the kernel before it (matrix products for the contractions, reductions as in
+      "fused"), rope 39 in float32 scored 1.6-1.9x faster without obstacles and 1.14x with a
+      table under it, cloth 30 x 50 1.9-2.9x and 1.2-1.4x (docs/library.md).
     """
     pr = problem
     if kernel is None:
@@ -299,7 +298,7 @@ def _chunk(
     if kernel not in KERNELS:
         raise ValueError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
     cpu = kernel == "cpu"
-    comps = _velocities(pr, twists, elementwise=True)
+    comps = _velocities(pr, twists)
     if cpu:
         e2 = _sum3([(comps[k] - pr.desired[None, :, k]) ** 2 for k in range(3)]) @ pr.far_weights
     else:
