@@ -289,7 +289,7 @@ def _chunk(
       by one matrix-vector product; the constraints' maximum as pairwise ``maximum``; the
       projection on (3, C, K) component arrays. XLA's CPU reductions over short axes are slow:
       against the kernel before it (matrix products for the contractions, reductions as in
-      "fused"), rope 39 in float32 scored 1.6-1.9x faster without obstacles and 1.14x with a
+      "fused"), rope 39 in float32 scored 1.6-1.9x faster without obstacles and 1.06-1.14x with a
       table under it, cloth 30 x 50 1.9-2.9x and 1.2-1.4x (docs/library.md).
     """
     pr = problem
