@@ -12,18 +12,14 @@ from jax.test_util import check_grads
 
 from dirigid_jax import obstacles as ob
 from dirigid_jax.logs import Log, load_log, save_log
-from dirigid_jax.tasks import DIRECT, DISTANCE, FIXED, Task, field_grid, trilinear
+from dirigid_jax.tasks import DIRECT, FIXED, Task, field_grid, trilinear
 from tests.helpers import task_spec
 
 BOX = ob.Box([0.0, 0.0, 0.0], [0.1, 0.1, 0.1])
 
 
-def _spec(corr=DISTANCE, cover=None, **kw):
-    return task_spec(corr, cover, **kw)
-
-
 def test_graph_nodes_avoid_obstacles_and_edges_are_26_connected():
-    t = Task(_spec(), BOX)
+    t = Task(task_spec(), BOX)
     g = t.graph
     assert np.all(np.abs(g.nodes).max(axis=1) > 0.1 + 0.002 - 1e-12)  # outside the grown box
     degrees = np.diff((g.graph + g.graph.T).tocsr().indptr)
@@ -35,7 +31,7 @@ def test_graph_nodes_avoid_obstacles_and_edges_are_26_connected():
 
 
 def test_fields_equal_an_independent_dijkstra_and_next_nodes_descend():
-    t = Task(_spec(), BOX)
+    t = Task(task_spec(), BOX)
     g = t.graph
     # Independent: shortest paths from the cover points' nodes with scipy's own predecessors.
     dist, pred = scipy.sparse.csgraph.dijkstra(
@@ -63,7 +59,7 @@ def test_fields_equal_an_independent_dijkstra_and_next_nodes_descend():
 
 
 def test_desired_motion_and_error_distance_correspondence():
-    t = Task(_spec(), BOX)
+    t = Task(task_spec(), BOX)
     pts = np.array([[0.25, 0.2, 0.0], [-0.25, -0.25, 0.0], [0.0, 0.21, 0.05]])
     motion, w = t.desired_motion(pts)
     idx, dist = t.correspondence(pts)
@@ -90,13 +86,13 @@ def test_desired_motion_and_error_distance_correspondence():
 
 def test_fixed_and_direct_correspondences():
     cover = np.array([[0.2, 0.0, 0.0], [0.2, 0.1, 0.0]])
-    fixed = Task(_spec(FIXED, cover), BOX)
+    fixed = Task(task_spec(FIXED, cover), BOX)
     pts = np.array([[0.2, 0.1, 0.0], [0.2, 0.0, 0.0]])  # swapped: point i is far from cover i
     idx, d = fixed.correspondence(pts)
     assert idx.tolist() == [0, 1] and np.all(d > 0.09)
     with pytest.raises(ValueError, match="one per cover point"):
         fixed.correspondence(pts[:1])
-    direct = Task(_spec(DIRECT, cover), BOX)
+    direct = Task(task_spec(DIRECT, cover), BOX)
     idx, d = direct.correspondence(pts)
     assert idx.tolist() == [1, 0] and np.allclose(d, 0.0)
     motion, _ = direct.desired_motion(pts + np.array([0.0, 0.0, 0.05]))  # 5 cm above: pulled
@@ -106,15 +102,15 @@ def test_fixed_and_direct_correspondences():
 
 def test_fields_are_cached_on_disk(tmp_path, monkeypatch):
     monkeypatch.setenv("DIRIGID_CACHE", str(tmp_path))
-    a = Task(_spec(name="cached"), BOX)
+    a = Task(task_spec(name="cached"), BOX)
     files = list((tmp_path / "fields").glob("cached-*.npz"))
     assert len(files) == 1
-    b = Task(_spec(name="cached"), BOX)
+    b = Task(task_spec(name="cached"), BOX)
     np.testing.assert_array_equal(a.dist, b.dist)
 
 
 def test_trilinear_field_is_exact_on_nodes_and_differentiable():
-    t = Task(_spec(), BOX)
+    t = Task(task_spec(), BOX)
     grid = jnp.asarray(field_grid(t))
     g = t.graph
     node = g.nodes[10]
@@ -135,11 +131,11 @@ def test_trilinear_field_is_exact_on_nodes_and_differentiable():
 
 def test_bad_task_specs_are_named():
     with pytest.raises(ValueError, match="correspondence"):
-        _spec("nearest")
+        task_spec("nearest")
     with pytest.raises(ValueError, match="workspace"):
-        _spec(workspace=((0, 0, 0), (0, 1, 1)))
+        task_spec(workspace=((0, 0, 0), (0, 1, 1)))
     with pytest.raises(ValueError, match="grid_step"):
-        _spec(grid_step=0.0)
+        task_spec(grid_step=0.0)
 
 
 def _log(t=3, p=4, g=2):
@@ -226,7 +222,7 @@ def test_covered_and_correspondence_distances_equal_the_plain_formulas_to_the_la
     rng = np.random.default_rng(11)
     cover = rng.uniform(-0.25, 0.25, (40, 3))
     normals = rng.normal(size=(40, 3))
-    t = Task(_spec(cover=cover, normals=normals, name="test-covered-plain"), BOX)
+    t = Task(task_spec(cover=cover, normals=normals, name="test-covered-plain"), BOX)
     s = t.spec
     for k in range(6):
         pts = rng.uniform(-0.3, 0.3, (120, 3))
@@ -247,7 +243,7 @@ def test_covered_and_correspondence_distances_equal_the_plain_formulas_to_the_la
 def test_task_keeps_the_last_points_results_without_sharing_them():
     """The closed loop asks three times per step for the same points: computed once, returned
     as copies (a caller's change does not reach the next call), recomputed for new points."""
-    t = Task(_spec(name="test-memo"), BOX)
+    t = Task(task_spec(name="test-memo"), BOX)
     rng = np.random.default_rng(12)
     pts = rng.uniform(-0.3, 0.3, (30, 3))
     pts[0] = t.spec.cover[1] + [0.0, 0.0, 0.005]  # cover point 1 covered
@@ -279,7 +275,7 @@ def test_task_keeps_the_last_points_results_without_sharing_them():
 def test_task_results_stay_right_when_threads_share_a_task():
     from concurrent.futures import ThreadPoolExecutor
 
-    t = Task(_spec(name="test-memo"), BOX)
+    t = Task(task_spec(name="test-memo"), BOX)
     rng = np.random.default_rng(13)
     sets = [rng.uniform(-0.3, 0.3, (25, 3)) for _ in range(4)]
     for k, pts in enumerate(sets):
