@@ -32,6 +32,7 @@ __all__ = [
     "rotations",
     "scalar",
     "setting",
+    "unit_vector",
 ]
 
 # A rotation matrix read from a simulator or a file carries rounding of about 1e-7 in float32;
@@ -257,3 +258,12 @@ def boolean(name: str, value: Any) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{name}: expected True or False, got {value!r}")
     return bool(value)
+
+
+def unit_vector(name: str, value: Any) -> np.ndarray:
+    """A host direction (3,): finite and non-zero, returned normalised (float64)."""
+    v = np.asarray(array(name, value, (3,), convert=False), dtype=float)
+    n = float(np.linalg.norm(v))
+    if n < 1e-12:
+        raise ValueError(f"{name}: expected a non-zero direction, got {v.tolist()}")
+    return v / n

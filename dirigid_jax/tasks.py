@@ -381,6 +381,52 @@ class Task:
     def done(self, points: Any) -> bool:
         return self.error(points) < self.spec.done_threshold
 
+    # -- what no object state can beat -------------------------------------------------------
+
+    def _slack(self, u: np.ndarray) -> np.ndarray:
+        """(C,) how far along ``u`` a cover point may lie from every object point and still
+        contribute nothing to :meth:`error`: a covered point has an object point within
+        ``along_normal`` along its normal n and ``distance_to_normal`` across it, so at most
+        ``along |n.u| + across sqrt(1 - (n.u)^2)`` along u; the direct task counts only
+        distances of at least ``distance_to_normal``."""
+        s = self.spec
+        if s.correspondence == DIRECT:
+            return np.full(s.num_cover, s.distance_to_normal)
+        nu = np.minimum(np.abs(s.normals @ u), 1.0)
+        return s.along_normal * nu + s.distance_to_normal * np.sqrt(1.0 - nu * nu)
+
+    def error_bound(self, points: Any, direction: Any) -> float:
+        """A lower bound of :meth:`error` (m) from the object's extent along ``direction``.
+
+        With ``[a, b]`` the interval the points span along the unit vector ``u``, every cover
+        point c whose ``u . c`` lies outside it by a gap g contributes at least
+        ``max(g - slack_c, 0)`` (a correspondence distance is at least the straight-line
+        distance, which is at least g; a covered point has ``g <= slack_c``, the most a covering
+        point may sit from c along u). Summed over the cover points.
+        """
+        u = _checks.unit_vector("direction", direction)
+        p = _checks.array("points", np.asarray(points, dtype=float), ("P", 3), convert=False)
+        s = p @ u
+        c = self.spec.cover @ u
+        gap = np.maximum(np.maximum(s.min() - c, c - s.max()), 0.0)
+        return float(np.sum(np.maximum(gap - self._slack(u), 0.0)))
+
+    def error_floor(self, extent: float, direction: Any) -> float:
+        """The least :meth:`error_bound` (m) over every object state whose points span at most
+        ``extent`` (m) along ``direction``: no such state has a lower task error.
+
+        The bound is ``F(y0) = sum_c max(|u . c - y0| - extent / 2 - slack_c, 0)`` for the
+        interval centred at ``y0``, convex and piecewise linear in ``y0``, so its minimum lies on
+        one of the breakpoints ``u . c +- (extent / 2 + slack_c)``, where it is evaluated.
+        """
+        u = _checks.unit_vector("direction", direction)
+        e = _checks.setting("extent", extent, 0.0)
+        c = self.spec.cover @ u
+        reach = 0.5 * e + self._slack(u)
+        y0 = np.concatenate([c - reach, c + reach])
+        f = np.maximum(np.abs(c[None, :] - y0[:, None]) - reach[None, :], 0.0).sum(axis=1)
+        return float(f.min())
+
     def desired_motion(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
         """Desired point velocities (P, 3) in m/s and weights (P,) in m (module docstring)."""
         p = np.asarray(points, dtype=float)

@@ -94,6 +94,12 @@ def check_tasks(d, names):
             v = log.twist_cmd[..., :3] if kind == "benchmark" else log.twist_cmd
             assert np.linalg.norm(v, axis=-1).max() <= 0.2 + 1e-9
             assert np.all(log.status >= 0)
+            # The final error is at least its bound (tests/test_tasks.py tests the bound).
+            x = r[kind]
+            assert 0 <= x["final_error_bound"] <= x["final_error"] + 1e-6 and x["final_extent"] > 0
+        f = r["error_floor"]
+        assert f["max_extent"] >= f["start_extent"] > 0
+        assert 0 <= f["at_max_extent"] <= f["at_start_extent"] <= r["new"]["initial_error"]
         assert r["sampling-sim"]["rollouts_per_call"] >= 2
         assert r["sampling-sim"]["budget_ms"] == pytest.approx(
             r["horizon"]["controller"]["ms_per_call_median"]

@@ -290,3 +290,77 @@ def test_task_results_stay_right_when_threads_share_a_task():
 
     with ThreadPoolExecutor(4) as pool:
         assert all(pool.map(check, range(400)))
+
+
+def _line_task(corr):
+    """Cover points along y (normals across it, and two along it), for the error bound."""
+    ys = np.linspace(-0.25, 0.25, 11)
+    cover = np.stack([np.full_like(ys, 0.2), ys, np.zeros_like(ys)], axis=1)
+    normals = np.tile([1.0, 0.0, 0.0], (len(ys), 1))
+    normals[[0, -1]] = [[0.0, 0.6, 0.8], [0.0, -1.0, 0.0]]
+    return task_spec(corr, cover, normals=normals)
+
+
+@pytest.mark.parametrize("corr", ["distance", FIXED, DIRECT])
+def test_error_bound_and_floor_never_exceed_the_task_error(corr):
+    t = Task(_line_task(corr), BOX)
+    u = np.array([0.0, 1.0, 0.0])
+    rng = np.random.default_rng(3)
+    n = t.spec.num_cover
+    tight = 0
+    for k in range(60):
+        # A short segment of points along a random direction, near the cover line or far
+        # from it; a third of the states put points on cover points (covered ones).
+        centre = np.array([0.2, 0.0, 0.0]) + rng.normal(scale=[0.05, 0.15, 0.05])
+        d = rng.normal(size=3)
+        pts = centre + np.outer(np.linspace(-0.5, 0.5, n), d / np.linalg.norm(d)) * rng.uniform(
+            0.02, 0.3
+        )
+        if k % 3 == 0:
+            pts[: n // 2] = t.spec.cover[: n // 2] + rng.normal(scale=0.002, size=(n // 2, 3))
+        err, bound = t.error(pts), t.error_bound(pts, u)
+        extent = float(np.ptp(pts @ u))
+        # The error's fields are float32 (6e-8 relative on distances below 1 m, 11 points).
+        assert bound <= err + 1e-6
+        assert t.error_floor(extent, u) <= bound + 1e-12
+        tight += bound > 0.5 * err > 0
+    assert tight > 0  # the bound is not vacuous: within 2x of the error in some states
+    # A point on every cover point but the last, 15 mm from it along its normal (-y): all
+    # covered (error 0 but for the direct task's 15 mm), the last although outside the span.
+    pts = t.spec.cover - [0.0, 0.015, 0.0] * (np.arange(n) == n - 1)[:, None]
+    assert t.error_bound(pts, u) <= t.error(pts) + 1e-6
+
+
+def test_error_floor_is_the_minimum_over_interval_centres():
+    t = Task(_line_task("distance"), BOX)
+    u = np.array([0.0, 2.0, 0.0])  # normalised by the method
+    c = t.spec.cover[:, 1]
+    slack = np.full(len(c), t.spec.distance_to_normal)
+    slack[0] = 0.02 * 0.6 + 0.01 * 0.8  # normal (0, 0.6, 0.8): along 0.6, across 0.8
+    slack[-1] = 0.02  # normal along y: only along_normal
+    for extent in (0.0, 0.05, 0.2, 0.45):
+        # Independent: a dense scan of the interval's centre with the plain per-point sum.
+        y0 = np.linspace(-0.6, 0.6, 24001)
+        gap = np.maximum(np.abs(c[None, :] - y0[:, None]) - extent / 2, 0.0)
+        dense = np.maximum(gap - slack[None, :], 0.0).sum(axis=1).min()
+        floor = t.error_floor(extent, u)
+        assert floor <= dense + 1e-12 and dense <= floor + len(c) * (y0[1] - y0[0])
+    assert t.error_floor(0.5, u) == 0.0  # every cover point within reach of a 0.5 m span
+    floors = [t.error_floor(e, u) for e in np.linspace(0.0, 0.5, 11)]
+    assert np.all(np.diff(floors) <= 0) and floors[0] > 0
+
+
+def test_error_bound_and_floor_name_bad_input():
+    t = Task(_line_task("distance"), BOX)
+    pts = np.zeros((4, 3))
+    for args, name in (
+        ((pts, [0.0, 0.0, 0.0]), "direction"),
+        ((pts, [0.0, 1.0]), "direction"),
+        ((np.zeros((4, 2)), [0.0, 1.0, 0.0]), "points"),
+    ):
+        with pytest.raises(ValueError, match=name):
+            t.error_bound(*args)
+    with pytest.raises(ValueError, match="extent"):
+        t.error_floor(-0.1, [0.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="direction"):
+        t.error_floor(0.1, [np.nan, 1.0, 0.0])

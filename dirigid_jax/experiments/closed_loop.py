@@ -5,7 +5,12 @@
   Dijkstra-field task, whose desired motion would tear the object; the first step above the
   scene's tear ratio is recorded (MuJoCo does not tear).
 * ``task-rope-zig`` (rope-matching-zig-path) and ``task-cloth-two-cylinders``: task error against
-  time, final error, done or not, start and end images and an MP4 per controller.
+  time, final error, done or not, start and end images and an MP4 per controller; and what no
+  object state can beat (``error_floor``): along the cover points' principal axis u, the least
+  task error of any state spanning at most the start's extent along u, and at most
+  ``(gamma_s + 0.02) * max rest distance`` (every state whose stretch ratio stays within the
+  horizon targets' limit), by :meth:`~dirigid_jax.tasks.Task.error_floor`; per controller the
+  bound at its final state (:meth:`~dirigid_jax.tasks.Task.error_bound`) and its extent.
 
 The task experiments also run two controllers beyond the paper: ``horizon``
 (:class:`~dirigid_jax.horizon.HorizonController`, receding-horizon gradient planning through the
@@ -29,7 +34,7 @@ from dirigid_jax.experiments.paper_tasks import paper_task
 from dirigid_jax.logs import Log
 from dirigid_jax.loop import paper_controller, run_closed_loop
 
-__all__ = ["TASK_CONTROLLERS", "controller_summary", "run_stretch", "run_task"]
+__all__ = ["TASK_CONTROLLERS", "controller_summary", "error_floors", "run_stretch", "run_task"]
 
 TASK_CONTROLLERS = ("new", "benchmark", "horizon", "sampling-sim")
 COLOURS = {"new": "b", "benchmark": "r", "horizon": "g", "sampling-sim": "m"}
@@ -128,6 +133,23 @@ def run_stretch(
     return result
 
 
+def error_floors(task: Any, start_points: Any, rest_distances: Any, gamma_limit: float) -> dict:
+    """The task's error floors along the cover points' principal axis (module docstring)."""
+    cover = task.spec.cover - task.spec.cover.mean(axis=0)
+    u = np.linalg.svd(cover, full_matrices=False)[2][0]
+    u = u * np.sign(u[np.argmax(np.abs(u))])  # the largest component positive: one sign
+    start = float(np.ptp(np.asarray(start_points) @ u))
+    reach = float(gamma_limit * np.max(rest_distances))
+    return {
+        "direction": u.tolist(),
+        "start_extent": start,
+        "at_start_extent": task.error_floor(start, u),
+        "gamma_limit": float(gamma_limit),
+        "max_extent": reach,
+        "at_max_extent": task.error_floor(reach, u),
+    }
+
+
 def _settings_dict(settings: Any) -> dict[str, Any]:
     import dataclasses
 
@@ -173,6 +195,7 @@ def run_task(
         "gamma_s": scene.gamma_s,
     }
     budget_ms = 100.0
+    floors = None
     for kind in TASK_CONTROLLERS:
         ctrl = _task_controller(kind, scene, task, params, budget_ms)
         grab = FrameGrabber(scene, every=5) if video else None
@@ -180,6 +203,11 @@ def run_task(
         out.log(log, f"-{kind}")
         err = np.asarray(log.task_error)
         summary = controller_summary(log)
+        points = log.arrays["points"]
+        if floors is None:
+            floors = error_floors(task, points[0], scene.rest_distances, scene.gamma_s + 0.02)
+            result["error_floor"] = floors
+        u = np.asarray(floors["direction"])
         if kind == "horizon":
             budget_ms = summary["ms_per_call_median"]
         result[kind] = {
@@ -189,6 +217,8 @@ def run_task(
             "final_error": float(err[-1]),
             "min_error": float(err.min()),
             "gamma_max": float(np.max(log.gamma)),
+            "final_error_bound": task.error_bound(points[-1], u),
+            "final_extent": float(np.ptp(points[-1] @ u)),
             "series": series(err, log.dt),
             "gamma_series": series(log.gamma, log.dt),
             "controller": summary,

@@ -215,6 +215,12 @@ def claims(d: dict[str, dict[str, Any] | None]) -> list[dict[str, str]]:
             + f"; horizon gamma max {_f(hz['gamma_max'])}, "
             f"{_f(hz['controller']['ms_per_call_median'], 1)} ms per call"
         )
+        if r.get("error_floor"):
+            f = r["error_floor"]
+            ev += (
+                f"; no state spanning the start's extent can go below {_f(f['at_start_extent'])}"
+                f" (one within gamma <= {_f(f['gamma_limit'])}: {_f(f['at_max_extent'])})"
+            )
         add(
             f"horizon_{label}",
             claim,
@@ -416,9 +422,10 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
         "control steps).",
         "",
         "| task | controller | initial error (m) | final error | min error | done | gamma max | "
-        "ms / call | evals / call |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "ms / call | evals / call | final bound (extent) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    floors: list[str] = []
     for n in ("task-rope-zig", "task-cloth-two-cylinders"):
         r = d.get(n)
         if not r:
@@ -431,8 +438,33 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
                 f"| {n} | {key} | {_f(x['initial_error'])} | {_f(x['final_error'])} | "
                 f"{_f(x['min_error'])} | {_f(x['done'])} | {_f(x['gamma_max'])} | "
                 f"{_f(x['controller']['ms_per_call_median'], 2)} | "
-                f"{_f(x['controller']['model_evals_per_call'], 1)} |"
+                f"{_f(x['controller']['model_evals_per_call'], 1)} | "
+                f"{_f(x.get('final_error_bound'))} ({_f(x.get('final_extent'))}) |"
             )
+        f = r.get("error_floor")
+        if f:
+            u = ", ".join(f"{c:.2f}" for c in f["direction"])
+            floors.append(
+                f"- {n}: along u = ({u}), no state spanning at most the start's "
+                f"{_f(f['start_extent'])} m has a task error below {_f(f['at_start_extent'])} m; "
+                f"none within gamma <= {_f(f['gamma_limit'])} (at most {_f(f['max_extent'])} m) "
+                f"below {_f(f['at_max_extent'])} m."
+            )
+    if floors:
+        L += [
+            "",
+            "What no state can beat: along u, the cover points' principal axis, a cover point "
+            "outside the object's span contributes at least its distance from the span (less the "
+            "covered test's slack), summed in `Task.error_bound`; `Task.error_floor` is its "
+            "least value over all spans of a given extent. The last column: the bound at each "
+            "controller's final state, and that state's extent along u (m).",
+            "",
+            *floors,
+        ]
+    for n in ("task-rope-zig", "task-cloth-two-cylinders"):
+        r = d.get(n)
+        if not r:
+            continue
         L += ["", img(n)]
         for key in ("new", "benchmark", "horizon", "sampling-sim"):
             for which in ("start", "end"):
