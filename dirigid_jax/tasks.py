@@ -402,10 +402,11 @@ class Task:
         point c whose ``u . c`` lies outside it by a gap g contributes at least
         ``max(g - slack_c, 0)`` (a correspondence distance is at least the straight-line
         distance, which is at least g; a covered point has ``g <= slack_c``, the most a covering
-        point may sit from c along u). Summed over the cover points.
+        point may sit from c along u). Summed over the cover points. (Exact up to the float32
+        rounding of the stored Dijkstra fields, about 1e-7 of a distance.)
         """
         u = _checks.unit_vector("direction", direction)
-        p = _checks.array("points", np.asarray(points, dtype=float), ("P", 3), convert=False)
+        p = np.asarray(_checks.array("points", points, ("P", 3), convert=False), dtype=float)
         s = p @ u
         c = self.spec.cover @ u
         gap = np.maximum(np.maximum(s.min() - c, c - s.max()), 0.0)

@@ -357,6 +357,8 @@ def test_error_bound_and_floor_name_bad_input():
         ((pts, [0.0, 0.0, 0.0]), "direction"),
         ((pts, [0.0, 1.0]), "direction"),
         ((np.zeros((4, 2)), [0.0, 1.0, 0.0]), "points"),
+        (("abc", [0.0, 1.0, 0.0]), "points"),
+        ((np.full((4, 3), np.nan), [0.0, 1.0, 0.0]), "points"),
     ):
         with pytest.raises(ValueError, match=name):
             t.error_bound(*args)
