@@ -265,5 +265,5 @@ def unit_vector(name: str, value: Any) -> np.ndarray:
     v = np.asarray(array(name, value, (3,), convert=False), dtype=float)
     n = float(np.linalg.norm(v))
     if n < 1e-12:
-        raise ValueError(f"{name}: expected a non-zero direction, got {v.tolist()}")
+        raise ValueError(f"{name}: expected a non-zero 3-vector, got {v.tolist()}")
     return v / n

@@ -68,10 +68,7 @@ def rope_rest_positions(
     apart, from ``start`` along ``direction`` (normalised)."""
     n = _checks.integer_setting("num_points", num_points, 2)
     length = _checks.setting("segment_length", segment_length, 0.0, strict=True)
-    d = _vec3("direction", direction)
-    if np.linalg.norm(d) < 1e-12:
-        raise ValueError("direction: expected a non-zero 3-vector")
-    d = d / np.linalg.norm(d)
+    d = _checks.unit_vector("direction", direction)
     s = np.arange(n)[:, None] * length
     return _vec3("start", start)[None, :] + s * d[None, :]
 
