@@ -214,3 +214,16 @@ def test_cli_help_and_bad_input(tmp_path, capsys, monkeypatch):
     assert out.returncode == 2 and "dir:" in out.stderr
     out = run("list")
     assert out.returncode == 0 and "timing" in out.stdout
+
+
+def test_report_written_elsewhere_links_its_images(tmp_path):
+    """A report written outside the results folder (into a folder it creates) links the images
+    there by relative paths with ``..``."""
+    import re
+    from pathlib import Path
+
+    results = Path(__file__).resolve().parent.parent / "benchmarks" / "results" / "paper"
+    target = write_report(results, tmp_path / "sub" / "R.md")
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", target.read_text())
+    assert len(links) > 10 and all(link.startswith("..") for link in links)
+    assert all((target.parent / link).is_file() for link in links)

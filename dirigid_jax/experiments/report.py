@@ -9,6 +9,7 @@ figures of the run that show them.
 from __future__ import annotations
 
 import json
+import os
 import platform
 from pathlib import Path
 from typing import Any
@@ -338,14 +339,15 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
     if not any(d.values()):
         raise ValueError(f"dir: {d_} holds no experiment results (run `dirigid experiment ...`)")
     target = Path(out) if out else d_ / "RESULTS.md"
+    target.parent.mkdir(parents=True, exist_ok=True)
+
+    def link(p: Path) -> str:
+        """``p`` relative to the report's folder (``..`` where the report lies elsewhere)."""
+        return Path(os.path.relpath(p.resolve(), target.parent.resolve())).as_posix()
 
     def img(name: str, suffix: str = "") -> str:
         p = d_ / f"{name}{suffix}.png"
-        return (
-            f"![{name}{suffix}]({p.relative_to(target.parent) if p.exists() else p.name})"
-            if p.exists()
-            else ""
-        )
+        return f"![{name}{suffix}]({link(p)})" if p.exists() else ""
 
     quick = any(v and v.get("quick") for v in d.values())
     L: list[str] = ["# Results: the paper's experiments on MuJoCo ground truth", ""]
@@ -470,7 +472,7 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
             for which in ("start", "end"):
                 p = d_ / f"{n}-{key}-{which}.png"
                 if p.exists():
-                    L.append(f"![{n} {key} {which}]({p.relative_to(target.parent)})")
+                    L.append(f"![{n} {key} {which}]({link(p)})")
         L.append("")
     tim = d.get("timing")
     if tim:
