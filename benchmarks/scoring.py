@@ -32,7 +32,7 @@ import _timing
 
 import dirigid_jax as dj
 from dirigid_jax import obstacles as ob
-from dirigid_jax.scoring import KERNELS, arithmetic_flops, make_problem, score
+from dirigid_jax.scoring import KERNELS, arithmetic_flops, default_chunk, make_problem, score
 
 
 def gemm_flops(dtype: jnp.dtype) -> float:
@@ -66,6 +66,25 @@ def case(kind: str, dtype: np.dtype, obstacles: bool):
     desired = c(0.05 * rng.standard_normal(pts.shape))
     problem = make_problem(ctrl.spec, state, desired)
     return ctrl, obj, state, problem, obs
+
+
+CHUNKS = (64, 256, 1024, 8192)
+
+
+def chunk_sweep(problem, cands, repeats: int = 7) -> dict:
+    """Candidates/s of :func:`score` at each chunk size of ``CHUNKS``, sampled in rounds (every
+    size once per round, so machine noise hits all alike); medians per size."""
+    fns = {ch: (lambda ch=ch: score(problem, cands, chunk=ch)) for ch in CHUNKS}
+    times: dict[int, list[float]] = {ch: [] for ch in CHUNKS}
+    for fn in fns.values():
+        _timing.median_seconds(fn, 1)
+    for _ in range(repeats):
+        for ch, fn in fns.items():
+            times[ch].append(_timing.median_seconds(fn, 1, warmup=0))
+    n = cands.shape[0]
+    rates = {str(ch): n / float(np.median(t)) for ch, t in times.items()}
+    best = max(rates, key=lambda k: rates[k])
+    return {"n": n, "candidates_per_s": rates, "best_chunk": int(best)}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -102,10 +121,12 @@ def run(args: argparse.Namespace) -> dict:
                 rng = np.random.default_rng(1)
                 for n in ns:
                     cands = jnp.asarray(0.15 * rng.standard_normal((n, 2, 6)), dtype)
-                    chunk = 8192 if not gpu else min(n, 1 << 16)
+                    chunk = default_chunk() if not gpu else min(n, 1 << 16)
                     reps = 3 if (quick or n >= 1 << 18) else 7
                     t = _timing.median_seconds(lambda: score(problem, cands, chunk=chunk), reps)
-                    row["score"].append({"n": n, "seconds": t, "candidates_per_s": n / t})
+                    row["score"].append(
+                        {"n": n, "chunk": chunk, "seconds": t, "candidates_per_s": n / t}
+                    )
                     mem = n * num_p * 3 * np.dtype(dtype).itemsize
                     if mem <= (2 << 30 if gpu else 512 << 20):
                         t2 = _timing.median_seconds(
@@ -129,7 +150,7 @@ def run(args: argparse.Namespace) -> dict:
                     )
                 n_k = min(max_n, 1 << 20 if gpu else 1 << 16) if not quick else ns[-1]
                 cands = jnp.asarray(0.15 * rng.standard_normal((n_k, 2, 6)), dtype)
-                chunk = 8192 if not gpu else min(n_k, 1 << 16)
+                chunk = default_chunk() if not gpu else min(n_k, 1 << 16)
                 fa, fb = (
                     (lambda k=k: score(problem, cands, chunk=chunk, kernel=k)) for k in KERNELS
                 )
@@ -144,6 +165,9 @@ def run(args: argparse.Namespace) -> dict:
                     f"{KERNELS[1]}_over_{KERNELS[0]}": float(np.median(ta) / np.median(tb)),
                 }
                 print(f"  kernels at N={n_k}: {row['kernels']}", flush=True)
+                if not gpu and not quick:
+                    row["chunks"] = chunk_sweep(problem, cands)
+                    print(f"  chunks at N={n_k}: {row['chunks']}", flush=True)
                 best = max(r["candidates_per_s"] for r in row["score"])
                 row["best_candidates_per_s"] = best
                 row["fraction_of_bound"] = best / row["bound_candidates_per_s"]

@@ -46,6 +46,7 @@ __all__ = [
     "Scores",
     "ScoringProblem",
     "arithmetic_flops",
+    "default_chunk",
     "make_problem",
     "near_points",
     "problem_core",
@@ -243,6 +244,21 @@ def _default_kernel() -> str:
     return "cpu" if jax.default_backend() == "cpu" else "fused"
 
 
+CPU_CHUNK = 256  # candidates per chunk on the CPU
+CHUNK = 8192  # candidates per chunk on a GPU or TPU
+
+
+def default_chunk(backend: str | None = None) -> int:
+    """The chunk size :func:`score` uses when given none: 256 candidates on the CPU, 8192 on a
+    GPU or TPU. On the project's 2-core CPU, alternating chunk sizes in one process, 256 scored
+    1.1-1.24x the candidates per second of 8192 for ropes of 20-100 points without obstacles,
+    1.1-1.2x for cloth 15 x 25 and 30 x 50 without and 1.7-1.9x with a table under them
+    (``benchmarks/scoring.py`` records the sweep as ``chunks``). ``backend``: None for
+    :func:`jax.default_backend`."""
+    backend = jax.default_backend() if backend is None else backend
+    return CPU_CHUNK if backend == "cpu" else CHUNK
+
+
 def _contract(a: Array, m: Array) -> Array:
     """``a @ m`` for a (C, K) by (K, P) product with a small K (twist components), written as K
     broadcast multiply-adds, which fuse with what follows. (As matrix products: slower on the
@@ -384,10 +400,11 @@ def _candidates(problem: ScoringProblem, candidates: Any) -> Any:
 
 
 def score(
-    problem: ScoringProblem, candidates: Any, chunk: int = 8192, kernel: str | None = None
+    problem: ScoringProblem, candidates: Any, chunk: int | None = None, kernel: str | None = None
 ) -> Scores:
     """Score N candidate twists (N, G, 6) (or (N, 6G)) in one jitted call (see the module).
 
+    ``chunk``: candidates evaluated at a time (memory O(chunk * P)); None: :func:`default_chunk`.
     ``kernel``: how a chunk is evaluated, ``"fused"`` (the default on a GPU or TPU) or
     ``"cpu"`` (the default on the CPU); both give the same scores to rounding."""
     if not isinstance(problem, ScoringProblem):
@@ -395,16 +412,18 @@ def score(
     if kernel is not None and kernel not in KERNELS:
         raise ValueError(f"kernel: expected None or one of {KERNELS}, got {kernel!r}")
     c = _candidates(problem, candidates)
+    if chunk is None:
+        chunk = default_chunk()
     ch = _checks.integer_setting("chunk", chunk, 1)
     return _score_jit(problem, c, chunk=ch, kernel=kernel)
 
 
 def score_sharded(
-    problem: ScoringProblem, candidates: Any, mesh: Any = None, chunk: int = 8192
+    problem: ScoringProblem, candidates: Any, mesh: Any = None, chunk: int | None = None
 ) -> Scores:
     """:func:`score` with the candidates split over the devices of ``mesh`` (a 1-D
     ``jax.sharding.Mesh``; all local devices by default). The problem is replicated; the
-    result equals the unsharded one."""
+    result equals the unsharded one. ``chunk`` per device, as for :func:`score`."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     if mesh is None:
@@ -418,6 +437,8 @@ def score_sharded(
     axis = mesh.axis_names[0]
     c = jax.device_put(c, NamedSharding(mesh, PartitionSpec(axis)))
     prob = jax.device_put(problem, NamedSharding(mesh, PartitionSpec()))
+    if chunk is None:
+        chunk = default_chunk(mesh.devices.flat[0].platform)
     fn = _sharded_fn(mesh, _checks.integer_setting("chunk", chunk, 1))
     obj, viol = fn(prob, c)
     return _best(obj[:n], viol[:n])

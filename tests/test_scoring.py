@@ -97,6 +97,20 @@ def test_each_kernel_equals_the_objective_one_by_one(obstacles, kernel):
         scoring._chunk(problem, jnp.asarray(cands), "gpu")
 
 
+def test_default_chunk_by_backend_gives_the_same_scores():
+    assert scoring.default_chunk("cpu") == scoring.CPU_CHUNK == 256
+    assert scoring.default_chunk("gpu") == scoring.CHUNK == 8192
+    assert scoring.default_chunk() == scoring.default_chunk(jax.default_backend())
+    rng = np.random.default_rng(11)
+    ctrl, state, desired, weights = _rope_problem(rng)
+    problem = make_problem(ctrl.spec, state, desired, weights)
+    cands = _candidates(rng, 2, 600, scale=0.15)  # three chunks of 256, the last one padded
+    auto, whole = score(problem, cands), score(problem, cands, chunk=600)
+    np.testing.assert_allclose(auto.objective, whole.objective, rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(auto.feasible, whole.feasible)
+    assert int(auto.best) == int(whole.best)
+
+
 def test_objective_near_obstacles_equals_full_projection_inside_the_ball():
     """Only points within one step's reach are projected; inside the velocity ball that is exact."""
     rng = np.random.default_rng(3)
