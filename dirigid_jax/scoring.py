@@ -252,7 +252,7 @@ def default_chunk(backend: str | None = None) -> int:
     """The chunk size :func:`score` uses when given none: 256 candidates on the CPU, 8192 on a
     GPU or TPU. On the project's 2-core CPU, alternating chunk sizes in one process, 256 scored
     1.1-1.24x the candidates per second of 8192 for ropes of 20-100 points without obstacles,
-    1.1-1.2x for cloth 15 x 25 and 30 x 50 without and 1.7-1.9x with a table under them
+    1.7-1.9x for cloth 15 x 25 and 30 x 50 with a table under them, 0.8-1.2x without
     (``benchmarks/scoring.py`` records the sweep as ``chunks``). ``backend``: None for
     :func:`jax.default_backend`."""
     backend = jax.default_backend() if backend is None else backend
