@@ -11,6 +11,8 @@ memory -- :func:`dirigid_jax.batch_predict` (velocities only) for comparison. Ev
 blocks on the result; figures are medians of repeated calls. ``kernels``: per case, both chunk
 kernels of :func:`~dirigid_jax.scoring.score` (``"fused"``, the GPU's default, and ``"cpu"``)
 sampled in alternation at one N (2^16 on the CPU, 2^20 on a GPU), and their ratio.
+``chunks`` (CPU, full runs): candidates/s of :func:`~dirigid_jax.scoring.score` at chunk sizes
+64, 256, 1024 and 8192 in rounds at N = 2^16, the evidence for the CPU's default chunk.
 
 The arithmetic bound: the device's measured float32 matrix-product rate (a large GEMM, the most
 a device can do) divided by :func:`dirigid_jax.scoring.arithmetic_flops` per candidate -- an
