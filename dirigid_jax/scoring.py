@@ -41,6 +41,7 @@ from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state
 from dirigid_jax.obstacles import as_primitives, point_terms, project_given
 
 __all__ = [
+    "DEFAULT_KERNEL",
     "FEASIBLE_TOL",
     "KERNELS",
     "Scores",
@@ -237,11 +238,11 @@ def problem_core(
 KERNELS = ("fused", "cpu")
 
 
-def _default_kernel() -> str:
-    """The :func:`_chunk` kernel for the default backend at trace time: ``"fused"`` on a GPU
-    or TPU, ``"cpu"`` on the CPU (both compute the same sums in a different order: equal to
-    rounding, and each tested against the controller's objective)."""
-    return "cpu" if jax.default_backend() == "cpu" else "fused"
+# The kernel :func:`score` uses when given none, on every backend. "cpu" was written for XLA's CPU
+# backend, whose reductions over short axes are slow; on one H200 it also beat "fused" at 2^20
+# candidates (64k chunks: 1.11-1.24x, rope 39 and cloth 30 x 50 with and without a table; one
+# 2^20 chunk: 0.99-1.14x; stop 28, docs/library.md). Both are tested against the controller.
+DEFAULT_KERNEL = "cpu"
 
 
 CPU_CHUNK = 256  # candidates per chunk on the CPU
@@ -297,9 +298,9 @@ def _chunk(
     problem: ScoringProblem, twists: Array, kernel: str | None = None
 ) -> tuple[Array, Array]:
     """Objective and largest violation of a chunk of candidates (C, G, 6), vectorised over the
-    chunk. ``kernel`` (None: :func:`_default_kernel`):
+    chunk. ``kernel`` (None: ``DEFAULT_KERNEL``, ``"cpu"``):
 
-    * ``"fused"`` (GPU, TPU): weighted sums per component and the constraints' maximum as
+    * ``"fused"``: weighted sums per component and the constraints' maximum as
       reductions, the projection on (C, K, 3) vectors; a chunk fuses into a few kernels;
     * ``"cpu"``: the squared errors summed over the components, then weighted over the points
       by one matrix-vector product; the constraints' maximum as pairwise ``maximum``; the
@@ -310,7 +311,7 @@ def _chunk(
     """
     pr = problem
     if kernel is None:
-        kernel = _default_kernel()
+        kernel = DEFAULT_KERNEL
     if kernel not in KERNELS:
         raise ValueError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
     cpu = kernel == "cpu"
@@ -405,8 +406,8 @@ def score(
     """Score N candidate twists (N, G, 6) (or (N, 6G)) in one jitted call (see the module).
 
     ``chunk``: candidates evaluated at a time (memory O(chunk * P)); None: :func:`default_chunk`.
-    ``kernel``: how a chunk is evaluated, ``"fused"`` (the default on a GPU or TPU) or
-    ``"cpu"`` (the default on the CPU); both give the same scores to rounding."""
+    ``kernel``: how a chunk is evaluated, ``"cpu"`` (the default, on every backend) or
+    ``"fused"``; both give the same scores to rounding."""
     if not isinstance(problem, ScoringProblem):
         raise ValueError(f"problem: expected a ScoringProblem, got {type(problem).__name__}")
     if kernel is not None and kernel not in KERNELS:

@@ -80,8 +80,8 @@ def test_batch_scores_equal_objective_and_violations_one_by_one(stretch, obstacl
 @pytest.mark.parametrize("kernel", scoring.KERNELS)
 @pytest.mark.parametrize("obstacles", [True, False])
 def test_each_kernel_equals_the_objective_one_by_one(obstacles, kernel):
-    # Both chunk kernels run here on the CPU -- the GPU's ("fused": reductions, (C, K, 3)
-    # projection) and the CPU's (matrix-vector sums, pairwise maximum, (3, C, K) projection) --
+    # Both chunk kernels run here -- "fused" (reductions, (C, K, 3) projection) and "cpu", the
+    # default on every backend (matrix-vector sums, pairwise maximum, (3, C, K) projection) --
     # against the controller's own objective and the plain constraint functions.
     rng = np.random.default_rng(7 + obstacles)
     ctrl, state, desired, weights = _rope_problem(rng, 1.25, obstacles)
@@ -92,7 +92,7 @@ def test_each_kernel_equals_the_objective_one_by_one(obstacles, kernel):
     np.testing.assert_allclose(obj, e, rtol=1e-12, atol=1e-14)
     mv = jax.vmap(lambda x: max_violation(x.reshape(-1), problem.constraints))(jnp.asarray(cands))
     np.testing.assert_allclose(viol, mv, atol=1e-15)
-    assert scoring._default_kernel() == "cpu"
+    assert scoring.DEFAULT_KERNEL == "cpu"
     with pytest.raises(ValueError, match="kernel: expected one of"):
         scoring._chunk(problem, jnp.asarray(cands), "gpu")
 
