@@ -9,7 +9,7 @@ below the object: the obstacle projection runs on all points) and without obstac
 violations, best feasible) in one jitted call, and -- up to the N whose (N, P, 3) output fits in
 memory -- :func:`dirigid_jax.batch_predict` (velocities only) for comparison. Every timing
 blocks on the result; figures are medians of repeated calls. ``kernels``: per case, both chunk
-kernels of :func:`~dirigid_jax.scoring.score` (``"fused"``, the GPU's default, and ``"cpu"``)
+kernels of :func:`~dirigid_jax.scoring.score` (``"fused"`` and ``"cpu"``, the default everywhere)
 sampled in alternation at one N (2^16 on the CPU, 2^20 on a GPU), and their ratio.
 ``chunks`` (CPU, full runs): candidates/s of :func:`~dirigid_jax.scoring.score` at chunk sizes
 64, 256, 1024 and 8192 in rounds at N = 2^16, the evidence for the CPU's default chunk.
