@@ -266,11 +266,28 @@ def tracking_cost(points: Any, desired: Any, weights: Any = None) -> TaskCost:
     )
 
 
+_ARGMIN_K = 16  # up to this many candidates: k passes of argmin instead of a partition
+
+
 def _nearest_k(d: np.ndarray, k: int) -> np.ndarray:
-    """Per row of ``d`` the indices of its ``k`` smallest entries, nearest first (a partial
-    partition, then a sort of those k only: the full argsort of every row took twice as long)."""
-    if k >= d.shape[1]:
+    """Per row of ``d`` the indices of its ``k`` smallest entries, nearest first, ties to the
+    lower index: the first ``k`` of a stable sort of each row. For k <= 16, k passes of
+    ``argmin`` (each masking the entries found); for the horizon's (441, 400) two-cylinder
+    distances and k = 4: 0.97 ms against 3.4 ms for the partial partition before it, identical
+    indices (*probe*, stop 28). Beyond 16 a partial partition, then a sort of those k only (the
+    full sort of every row took twice as long); ties at the k-th value then fall either way."""
+    num = d.shape[1]
+    if k >= num:
         return np.argsort(d, axis=1, kind="stable")
+    if k <= _ARGMIN_K:
+        work = np.array(d, dtype=float, copy=True)
+        rows = np.arange(d.shape[0])
+        out = np.empty((d.shape[0], k), dtype=np.intp)
+        for j in range(k):
+            i = np.argmin(work, axis=1)  # the first minimum: ties to the lower index
+            out[:, j] = i
+            work[rows, i] = np.inf
+        return out
     idx = np.argpartition(d, k - 1, axis=1)[:, :k]
     order = np.argsort(np.take_along_axis(d, idx, axis=1), axis=1, kind="stable")
     return np.take_along_axis(idx, order, axis=1)

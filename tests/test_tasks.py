@@ -208,12 +208,14 @@ def test_nearest_k_equals_the_first_k_of_a_full_sort():
 
     rng = np.random.default_rng(4)
     d = rng.uniform(size=(30, 200))
-    for k in (1, 4, 199, 200, 250):
+    for k in (1, 4, 16, 17, 199, 200, 250):  # both sides of the argmin / partition switch
         got = _nearest_k(d, k)
         assert np.array_equal(got, np.argsort(d, axis=1, kind="stable")[:, :k])
-    tied = np.round(d * 5) / 5  # many exact ties: the k smallest values, nearest first
-    got = _nearest_k(tied, 6)
-    assert np.array_equal(np.take_along_axis(tied, got, 1), np.sort(tied, axis=1)[:, :6])
+    tied = np.round(d * 5) / 5  # many exact ties
+    for k in (1, 6, 16):  # up to 16: ties to the lower index, as a stable sort
+        assert np.array_equal(_nearest_k(tied, k), np.argsort(tied, axis=1, kind="stable")[:, :k])
+    got = _nearest_k(tied, 40)  # beyond: the k smallest values, nearest first
+    assert np.array_equal(np.take_along_axis(tied, got, 1), np.sort(tied, axis=1)[:, :40])
 
 
 def test_covered_and_correspondence_distances_equal_the_plain_formulas_to_the_last_bit():
