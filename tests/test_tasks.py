@@ -216,6 +216,10 @@ def test_nearest_k_equals_the_first_k_of_a_full_sort():
         assert np.array_equal(_nearest_k(tied, k), np.argsort(tied, axis=1, kind="stable")[:, :k])
     got = _nearest_k(tied, 40)  # beyond: the k smallest values, nearest first
     assert np.array_equal(np.take_along_axis(tied, got, 1), np.sort(tied, axis=1)[:, :40])
+    far = np.where(rng.uniform(size=d.shape) < 0.98, np.inf, d)  # unreachable: rows with < k finite
+    assert np.any(np.sum(np.isfinite(far), axis=1) < 6)
+    for k in (6, 16):  # still k distinct indices in stable-sort order
+        assert np.array_equal(_nearest_k(far, k), np.argsort(far, axis=1, kind="stable")[:, :k])
 
 
 def test_covered_and_correspondence_distances_equal_the_plain_formulas_to_the_last_bit():
