@@ -61,6 +61,24 @@ def paired_samples(
     return np.asarray(a), np.asarray(b)
 
 
+def round_robin(fns: dict, repeats: int, inner: int = 5) -> dict[Any, np.ndarray]:
+    """Per-call wall times of every function, sampled in rotating order, each call blocked."""
+    names = list(fns)
+    for name in names:
+        for _ in range(3):
+            jax.block_until_ready(fns[name]())
+    out: dict[str, list[float]] = {n: [] for n in names}
+    for k in range(repeats):
+        order = names[k % len(names) :] + names[: k % len(names)]
+        for name in order:
+            fn = fns[name]
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                jax.block_until_ready(fn())
+            out[name].append((time.perf_counter() - t0) / inner)
+    return {n: np.asarray(v) for n, v in out.items()}
+
+
 def machine() -> dict[str, Any]:
     dev = jax.devices()[0]
     return {

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -35,24 +34,6 @@ import _timing
 from model_eval import make_case
 
 import dirigid_jax as dj
-
-
-def round_robin(fns: dict, repeats: int, inner: int = 5) -> dict[str, np.ndarray]:
-    """Per-call wall times of every function, sampled in rotating order, each call blocked."""
-    names = list(fns)
-    for name in names:
-        for _ in range(3):
-            jax.block_until_ready(fns[name]())
-    out: dict[str, list[float]] = {n: [] for n in names}
-    for k in range(repeats):
-        order = names[k % len(names) :] + names[: k % len(names)]
-        for name in order:
-            fn = fns[name]
-            t0 = time.perf_counter()
-            for _ in range(inner):
-                jax.block_until_ready(fn())
-            out[name].append((time.perf_counter() - t0) / inner)
-    return {n: np.asarray(v) for n, v in out.items()}
 
 
 def main(argv=None) -> int:
@@ -91,7 +72,7 @@ def main(argv=None) -> int:
             "validated": lambda: dj.predict(params, obj, state, tw),
             "validated_numpy": lambda: dj.predict(params, obj, state, tw_np),
         }
-        samples = round_robin(fns, repeats)
+        samples = _timing.round_robin(fns, repeats)
         med = {k: float(np.median(v)) * 1e6 for k, v in samples.items()}
         row = {
             "object": kind,

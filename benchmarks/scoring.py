@@ -74,15 +74,10 @@ CHUNKS = (64, 256, 1024, 8192)
 
 
 def chunk_sweep(problem, cands, repeats: int = 7) -> dict:
-    """Candidates/s of :func:`score` at each chunk size of ``CHUNKS``, sampled in rounds (every
-    size once per round, so machine noise hits all alike); medians per size."""
+    """Candidates/s of :func:`score` at each chunk size of ``CHUNKS``, sampled round-robin (so
+    machine noise hits all alike); medians per size."""
     fns = {ch: (lambda ch=ch: score(problem, cands, chunk=ch)) for ch in CHUNKS}
-    times: dict[int, list[float]] = {ch: [] for ch in CHUNKS}
-    for fn in fns.values():
-        _timing.median_seconds(fn, 1)
-    for _ in range(repeats):
-        for ch, fn in fns.items():
-            times[ch].append(_timing.median_seconds(fn, 1, warmup=0))
+    times = _timing.round_robin(fns, repeats, inner=1)
     n = cands.shape[0]
     rates = {str(ch): n / float(np.median(t)) for ch, t in times.items()}
     best = max(rates, key=lambda k: rates[k])

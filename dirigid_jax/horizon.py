@@ -272,28 +272,22 @@ _ARGMIN_K = 16  # up to this many candidates: k passes of argmin instead of a pa
 def _nearest_k(d: np.ndarray, k: int) -> np.ndarray:
     """Per row of ``d`` the indices of its ``k`` smallest entries, nearest first, ties to the
     lower index: the first ``k`` of a stable sort of each row. For k <= 16, k passes of
-    ``argmin`` (each masking the entries found); the horizon's whole candidate search on the
-    (441, 400) two-cylinder distances, k = 4, took 3.4-4.4 ms against 4.5-6.4 ms with the
-    partial partition before it, alternated in two runs, identical indices (stop 28). Beyond 16 a partial partition, then a sort of those k only (the
-    full sort of every row took twice as long); ties at the k-th value then fall either way."""
-    num = d.shape[1]
-    if k >= num:
+    ``argmin``, each masking the entry found with inf (the row's own infinite distances, of
+    unreachable points, are first lowered to the largest float, so a masked entry is never
+    found again); the horizon's whole candidate search on the (441, 400) two-cylinder
+    distances, k = 4, took 3.4-4.4 ms against 4.5-6.4 ms with the partial partition before it,
+    alternated in two runs, identical indices (stop 28). Beyond 16 a partial partition, then a
+    sort of those k only (the full sort of every row took twice as long); ties at the k-th
+    value then fall either way."""
+    if k >= d.shape[1]:
         return np.argsort(d, axis=1, kind="stable")
     if k <= _ARGMIN_K:
-        work = np.array(d, dtype=float, copy=True)
+        work = np.minimum(np.asarray(d, dtype=float), np.finfo(float).max)  # a fresh array
         rows = np.arange(d.shape[0])
-        taken = np.zeros(d.shape, dtype=bool)
         out = np.empty((d.shape[0], k), dtype=np.intp)
         for j in range(k):
-            i = np.argmin(work, axis=1)  # the first minimum: ties to the lower index
-            # Where only infinite distances are left (unreachable points), the first minimum
-            # may be an entry already taken: take the first one not yet taken instead.
-            again = taken[rows, i]
-            if again.any():
-                i = np.where(again, np.argmax(~taken, axis=1), i)
-            out[:, j] = i
+            out[:, j] = i = np.argmin(work, axis=1)  # the first minimum: ties to the lower index
             work[rows, i] = np.inf
-            taken[rows, i] = True
         return out
     idx = np.argpartition(d, k - 1, axis=1)[:, :k]
     order = np.argsort(np.take_along_axis(d, idx, axis=1), axis=1, kind="stable")
