@@ -12,6 +12,9 @@ of making the same prediction are sampled round-robin, every call blocked on its
   velocities waited for;
 - ``flag_read``: as ``flag_unread``, and the flag read back to the host (its transfer started at
   once, then waited for, as :func:`dirigid_jax.predict` does);
+- ``flag_host``: as ``flag_read``, with the flag placed in pinned host memory by the compiled
+  program itself (``jax.device_put(flag, jax.memory.Space.Host)`` inside the jit), so reading it
+  waits for the program and nothing else;
 - ``validated``: :func:`dirigid_jax.predict` with a JAX-array twist (shape checks + the flag);
 - ``validated_numpy``: :func:`dirigid_jax.predict` with a NumPy twist (checked on the host, then
   transferred).
@@ -49,6 +52,12 @@ def main(argv=None) -> int:
         return out, jnp.all(jnp.isfinite(twist))
 
     flagged = jax.jit(with_flag)
+
+    def with_host_flag(params, obj, state, twist, obstacles, dt):  # type: ignore[no-untyped-def]
+        out, ok = with_flag(params, obj, state, twist, obstacles, dt)
+        return out, jax.device_put(ok, jax.memory.Space.Host)
+
+    host_flagged = jax.jit(with_host_flag)
     rows = []
     for kind, n in (("rope", 39), ("cloth", (30, 50))):
         obj, state, params, *_ = make_case(kind, n, 2, np.dtype(np.float32))
@@ -64,11 +73,18 @@ def main(argv=None) -> int:
                 raise ValueError("twist")
             return out
 
+        def flag_host():  # type: ignore[no-untyped-def]
+            out, ok = host_flagged(params, obj, state, tw, None, dt)
+            if not np.asarray(ok):
+                raise ValueError("twist")
+            return out
+
         fns = {
             "bare_defaults": lambda: bare(params, obj, state, tw),
             "bare": lambda: bare(params, obj, state, tw, None, dt),
             "flag_unread": lambda: flagged(params, obj, state, tw, None, dt)[0],
             "flag_read": flag_read,
+            "flag_host": flag_host,
             "validated": lambda: dj.predict(params, obj, state, tw),
             "validated_numpy": lambda: dj.predict(params, obj, state, tw_np),
         }

@@ -293,10 +293,17 @@ def predict_velocities(
 
 def _checked(fn: Any) -> Any:
     """For JAX-array twists: the finiteness check rides along in the same compiled call (no extra
-    dispatch, one scalar back); host (NumPy) twists are checked with NumPy before the call."""
+    dispatch, one scalar back); host (NumPy) twists are checked with NumPy before the call.
+
+    The program writes the flag into host memory itself (``jax.memory.Space.Host``), so reading
+    it waits for the program and for no separate device-to-host transfer afterwards
+    (``benchmarks/predict_overhead.py``: ``flag_host`` against ``flag_read``)."""
 
     def run(params, obj, state, twist, obstacles, dt):  # type: ignore[no-untyped-def]
-        return fn(params, obj, state, twist, obstacles, dt), jnp.all(jnp.isfinite(twist))
+        ok = jnp.all(jnp.isfinite(twist))
+        return fn(params, obj, state, twist, obstacles, dt), jax.device_put(
+            ok, jax.memory.Space.Host
+        )
 
     return jax.jit(run)
 
@@ -328,9 +335,7 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
     out, ok = checked(params, obj, state, t, *rest)
     if isinstance(ok, jax.core.Tracer):
         return out
-    # One device-to-host read of the flag, started at once and then waited for (on the H100
-    # this read is most of the validated call's overhead; started early it costs less).
-    ok.copy_to_host_async()
+    # The flag already lies in host memory (see _checked): this waits for the program only.
     if not np.asarray(ok):
         raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return out
