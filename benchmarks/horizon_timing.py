@@ -10,8 +10,11 @@ the default settings and variants of one setting each. Planning precision: float
 default) and float64 for the defaults. ``rolled`` keeps the rollout's loop rolled, which the
 default ``unroll`` does on the CPU only (there the two are the same program); ``dykstra`` runs
 the defaults with the projection backend ``"dykstra"`` (no host callback in the plan). Per scene
-the JSON also gives the host-side task cost of one call (``host_task_cost_ms``), which every
-variant pays.
+the JSON also gives the host-side work of one call, which every variant pays: the task's
+candidate search (``host_candidates_ms``, :func:`dirigid_jax.horizon.task_candidates`), and
+what building a whole task cost from scratch costs (``task_cost_build_ms``,
+:func:`~dirigid_jax.horizon.make_task_cost`: the candidates and its constant arrays, which a
+controller builds once; before stop 29 this was the only figure, named ``host_task_cost_ms``).
 """
 
 from __future__ import annotations
@@ -67,7 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from dirigid_jax.experiments.paper_tasks import paper_task
-    from dirigid_jax.horizon import HorizonController, HorizonSettings, make_task_cost
+    from dirigid_jax.horizon import (
+        HorizonController,
+        HorizonSettings,
+        make_task_cost,
+        task_candidates,
+    )
     from dirigid_jax.loop import paper_controller
     from dirigid_jax.sim import make_scene
     from dirigid_jax.tasks import field_grid
@@ -108,12 +116,14 @@ def main(argv: list[str] | None = None) -> int:
         # The host-side part of every call: the task cost's candidates (nearest points).
         grid = jnp.asarray(field_grid(task, fill="extend"))
         s0 = HorizonSettings()
-        host = _timing.median_seconds(
+        host = _timing.median_seconds(lambda: task_candidates(task, state.points, s0.candidates), 9)
+        build = _timing.median_seconds(
             lambda: make_task_cost(task, state.points, s0.candidates, s0.temperature, grid), 5
         )
         out["scenes"][name] = {
             "points": scene.num_points,
-            "host_task_cost_ms": host * 1e3,
+            "host_candidates_ms": host * 1e3,
+            "task_cost_build_ms": build * 1e3,
             "variants": rows,
         }
     _timing.write_json(args.out, out)

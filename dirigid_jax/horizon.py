@@ -73,6 +73,7 @@ __all__ = [
     "resolved_unroll",
     "rollout",
     "so3_exp",
+    "task_candidates",
     "task_cost",
     "tracking_cost",
     "watched_pairs",
@@ -304,7 +305,7 @@ def make_task_cost(
     distance now. ``grid`` (from :func:`dirigid_jax.tasks.field_grid`) may be passed to reuse it.
     """
     template = _task_cost_template(task, np.asarray(points).shape[0], temperature, grid)
-    cand = _task_candidates(task, points, candidates)
+    cand = task_candidates(task, points, candidates)
     return dataclasses.replace(template, candidates=jnp.asarray(cand, dtype=jnp.int32))
 
 
@@ -329,8 +330,23 @@ def _task_cost_template(task: Any, num_p: int, temperature: float, grid: Any) ->
     )
 
 
-def _task_candidates(task: Any, points: Any, candidates: int) -> np.ndarray:
-    """(C, K) int32: the candidate object points of every cover point (:func:`make_task_cost`)."""
+def task_candidates(task: Any, points: Any, candidates: int = 4) -> np.ndarray:
+    """(C, K) int32 (host): the candidate object points of every cover point -- the part of
+    :func:`make_task_cost` that depends on the points, and the host work of every
+    :class:`HorizonController` call (its other task-cost arrays are built once).
+
+    Args:
+        task: a :class:`~dirigid_jax.tasks.Task`.
+        points: (P, 3) current object points (m).
+        candidates: K >= 1, how many nearest object points per cover point (by the task's
+            correspondence distance; the fixed correspondence keeps its one point).
+    """
+    if (
+        isinstance(candidates, bool)
+        or not isinstance(candidates, (int, np.integer))
+        or candidates < 1
+    ):
+        raise ValueError(f"candidates: expected an integer >= 1, got {candidates!r}")
     s = task.spec
     p = np.asarray(points, dtype=float)
     if s.correspondence == FIXED:
@@ -754,7 +770,7 @@ class HorizonController:
                 temperature,
                 _task_cost_template(self.task, num_p, temperature, self._grid),
             )
-        cand = _task_candidates(self.task, points, self.settings.candidates)
+        cand = task_candidates(self.task, points, self.settings.candidates)
         return dataclasses.replace(self._template[1], candidates=cand)
 
     def __call__(

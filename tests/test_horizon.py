@@ -320,3 +320,30 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
         assert info["objective_end"] == float(ref_info.cost_end)
         assert h.last_info is not None and float(h.last_info.cost_end) == info["objective_end"]
         warm = jnp.asarray(ref_plan, jnp.float32)
+
+
+def test_task_candidates_are_the_task_costs_candidates_and_check_their_count():
+    """The public per-call candidate search equals what :func:`make_task_cost` stores: for each
+    cover point its K nearest object points by the task's correspondence distance."""
+    from dirigid_jax.tasks import Task
+
+    rng = np.random.default_rng(11)
+    ctrl, state = _rope(rng)
+    pts = np.asarray(state.points)
+    cover = pts[[2, 5, 8]] + np.array([0.0, 0.04, 0.03])
+    spec = task_spec(
+        cover=cover,
+        name="test-task-candidates",
+        grid_step=0.04,
+        workspace=((-0.1, -0.15, -0.1), (0.35, 0.15, 0.15)),
+        done_threshold=0.01,
+    )
+    task = Task(spec, ctrl.obstacles)
+    got = hz.task_candidates(task, pts, 3)
+    assert got.shape == (3, 3) and got.dtype == np.int32
+    np.testing.assert_array_equal(got, np.asarray(hz.make_task_cost(task, pts, 3).candidates))
+    d = task.correspondence_distances(pts)
+    np.testing.assert_array_equal(got, np.argsort(d, axis=1, kind="stable")[:, :3])
+    for bad in (0, -2, 1.5, True, "4"):
+        with pytest.raises(ValueError, match="candidates"):
+            hz.task_candidates(task, pts, bad)
