@@ -11,8 +11,9 @@ memory -- :func:`dirigid_jax.batch_predict` (velocities only) for comparison. Ev
 blocks on the result; figures are medians of repeated calls. ``kernels``: per case, both chunk
 kernels of :func:`~dirigid_jax.scoring.score` (``"fused"`` and ``"cpu"``, the default everywhere)
 sampled in alternation at one N (2^16 on the CPU, 2^20 on a GPU), and their ratio.
-``chunks`` (CPU, full runs): candidates/s of :func:`~dirigid_jax.scoring.score` at chunk sizes
-64, 256, 1024 and 8192 in rounds at N = 2^16, the evidence for the CPU's default chunk.
+``chunks`` (full runs): candidates/s of :func:`~dirigid_jax.scoring.score` at chunk sizes
+64, 256, 1024 and 8192 in rounds at N = 2^16 on the CPU, the evidence for its default chunk; on
+a GPU 8192 to 2^20 at N = 2^20 (the sizes whose (chunk, P) arrays stay under 4 GiB).
 
 The arithmetic bound: the device's measured float32 matrix-product rate (a large GEMM, the most
 a device can do) divided by :func:`dirigid_jax.scoring.arithmetic_flops` per candidate -- an
@@ -71,12 +72,15 @@ def case(kind: str, dtype: np.dtype, obstacles: bool):
 
 
 CHUNKS = (64, 256, 1024, 8192)
+# On a GPU: sizes up to one chunk of 2^20, those whose (chunk, P) float arrays stay under 4 GiB.
+GPU_CHUNKS = (8192, 1 << 16, 1 << 18, 1 << 20)
+GPU_CHUNK_BYTES = 4 << 30
 
 
-def chunk_sweep(problem, cands, repeats: int = 7) -> dict:
-    """Candidates/s of :func:`score` at each chunk size of ``CHUNKS``, sampled round-robin (so
+def chunk_sweep(problem, cands, repeats: int = 7, sizes=CHUNKS) -> dict:
+    """Candidates/s of :func:`score` at each chunk size of ``sizes``, sampled round-robin (so
     machine noise hits all alike); medians per size."""
-    fns = {ch: (lambda ch=ch: score(problem, cands, chunk=ch)) for ch in CHUNKS}
+    fns = {ch: (lambda ch=ch: score(problem, cands, chunk=ch)) for ch in sizes}
     times = _timing.round_robin(fns, repeats, inner=1)
     n = cands.shape[0]
     rates = {str(ch): n / float(np.median(t)) for ch, t in times.items()}
@@ -162,8 +166,14 @@ def run(args: argparse.Namespace) -> dict:
                     f"{KERNELS[1]}_over_{KERNELS[0]}": float(np.median(ta) / np.median(tb)),
                 }
                 print(f"  kernels at N={n_k}: {row['kernels']}", flush=True)
-                if not gpu and not quick:
-                    row["chunks"] = chunk_sweep(problem, cands)
+                if not quick:
+                    sizes = CHUNKS
+                    if gpu:
+                        per = num_p * 3 * np.dtype(dtype).itemsize
+                        sizes = tuple(
+                            c for c in GPU_CHUNKS if c <= n_k and c * per <= GPU_CHUNK_BYTES
+                        )
+                    row["chunks"] = chunk_sweep(problem, cands, sizes=sizes)
                     print(f"  chunks at N={n_k}: {row['chunks']}", flush=True)
                 best = max(r["candidates_per_s"] for r in row["score"])
                 row["best_candidates_per_s"] = best
