@@ -20,6 +20,7 @@ Conventions (``docs/conventions.md``): twist[g] = [v, omega], v in the world fra
 
 from __future__ import annotations
 
+import functools
 from typing import Any, TypeAlias
 
 import jax
@@ -291,21 +292,40 @@ def predict_velocities(
     return pdot
 
 
-def _checked(fn: Any) -> Any:
+def _checked(fn: Any, host_flag: bool) -> Any:
     """For JAX-array twists: the finiteness check rides along in the same compiled call (no extra
     dispatch, one scalar back); host (NumPy) twists are checked with NumPy before the call.
 
-    The program writes the flag into host memory itself (``jax.memory.Space.Host``), so reading
-    it waits for the program and for no separate device-to-host transfer afterwards
-    (``benchmarks/predict_overhead.py``: ``flag_host`` against ``flag_read``)."""
+    With ``host_flag`` the program writes the flag into host memory itself
+    (``jax.memory.Space.Host``), so reading it waits for the program and for no separate
+    device-to-host transfer afterwards (``benchmarks/predict_overhead.py``: ``flag_host``
+    against ``flag_read``)."""
 
     def run(params, obj, state, twist, obstacles, dt):  # type: ignore[no-untyped-def]
         ok = jnp.all(jnp.isfinite(twist))
-        return fn(params, obj, state, twist, obstacles, dt), jax.device_put(
-            ok, jax.memory.Space.Host
-        )
+        if host_flag:
+            ok = jax.device_put(ok, jax.memory.Space.Host)
+        return fn(params, obj, state, twist, obstacles, dt), ok
 
     return jax.jit(run)
+
+
+@functools.cache
+def _host_flag_works(platform: str) -> bool:
+    """Whether a compiled program on ``platform`` can write its flag into host memory: one tiny
+    program compiled and run on the first validated call there (memory spaces are a newer XLA
+    feature; where it fails, the flag comes back by an ordinary read)."""
+    try:
+        device = jax.devices(platform)[0]
+        probe = jax.jit(lambda x: jax.device_put(jnp.all(x > 0), jax.memory.Space.Host))
+        return bool(np.asarray(probe(jax.device_put(np.ones(2, np.float32), device))))
+    except Exception:  # any failure means: use the ordinary read
+        return False
+
+
+def _platform(x: Any) -> str:
+    devices = x.devices() if isinstance(x, jax.Array) else ()
+    return next(iter(devices)).platform if len(devices) == 1 else jax.default_backend()
 
 
 def _batched(params, obj, state, twists, obstacles, dt):  # type: ignore[no-untyped-def]
@@ -316,9 +336,9 @@ def _batched(params, obj, state, twists, obstacles, dt):  # type: ignore[no-unty
 
 
 _predict_jit = jax.jit(predict_velocities, static_argnames=("layout",))
-_predict_checked_jit = _checked(predict_velocities)
+_predict_checked_jit = {flag: _checked(predict_velocities, flag) for flag in (True, False)}
 _batch_predict_jit = jax.jit(_batched)
-_batch_predict_checked_jit = _checked(_batched)
+_batch_predict_checked_jit = {flag: _checked(_batched, flag) for flag in (True, False)}
 
 
 def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any:
@@ -332,10 +352,13 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
         if not np.all(np.isfinite(t)):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return plain(params, obj, state, t, *rest)
-    out, ok = checked(params, obj, state, t, *rest)
+    if isinstance(t, jax.core.Tracer):
+        return plain(params, obj, state, t, *rest)
+    out, ok = checked[_host_flag_works(_platform(t))](params, obj, state, t, *rest)
     if isinstance(ok, jax.core.Tracer):
         return out
-    # The flag already lies in host memory (see _checked): this waits for the program only.
+    # Where the platform allows, the flag already lies in host memory (see _checked), and this
+    # waits for the program only.
     if not np.asarray(ok):
         raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return out

@@ -57,11 +57,20 @@ def test_directional_jacobian_rejects(rope, over, match):
         dj.directional_rigidity_jacobian(**_args(rope, **over))
 
 
+@pytest.mark.parametrize("host_flag", [True, False])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
-def test_non_finite_jax_twist_is_rejected_after_the_compiled_call(rope, bad):
-    """A JAX-array twist is checked inside the compiled call and its flag read back on the host:
-    NaN or inf raises for predict and batch_predict; a finite one gives the NumPy twist's answer;
-    under an outer jit the check steps aside (nothing to read)."""
+def test_non_finite_jax_twist_is_rejected_after_the_compiled_call(
+    rope, bad, host_flag, monkeypatch
+):
+    """A JAX-array twist is checked inside the compiled call and its flag read back on the host
+    (written into host memory by the program, or -- where a platform cannot -- read back as an
+    ordinary array): NaN or inf raises for predict and batch_predict; a finite one gives the
+    NumPy twist's answer; under an outer jit the check steps aside (nothing to read)."""
+    from dirigid_jax import models
+
+    assert models._host_flag_works(jax.default_backend())  # the CPU can: the default path
+    if not host_flag:
+        monkeypatch.setattr(models, "_host_flag_works", lambda platform: False)
     pts, rest, grasp, pos, rot = rope
     obj = dj.DeformableObject.create(rest, grasp)
     state = dj.ObjectState.create(pts, pos, rot)
