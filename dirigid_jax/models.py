@@ -354,11 +354,14 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
         return plain(params, obj, state, t, *rest)
     if isinstance(t, jax.core.Tracer):
         return plain(params, obj, state, t, *rest)
-    out, ok = checked[_host_flag_works(_platform(t))](params, obj, state, t, *rest)
+    host_flag = _host_flag_works(_platform(t))
+    out, ok = checked[host_flag](params, obj, state, t, *rest)
     if isinstance(ok, jax.core.Tracer):
         return out
-    # Where the platform allows, the flag already lies in host memory (see _checked), and this
-    # waits for the program only.
+    # Where the platform allows, the flag already lies in host memory (see _checked) and this
+    # waits for the program only; elsewhere its transfer is started at once, then waited for.
+    if not host_flag:
+        ok.copy_to_host_async()
     if not np.asarray(ok):
         raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return out
