@@ -14,7 +14,7 @@ the JSON also gives the host-side work of one call, which every variant pays: th
 candidate search (``host_candidates_ms``, :func:`dirigid_jax.horizon.task_candidates`), and
 what building a whole task cost from scratch costs (``task_cost_build_ms``,
 :func:`~dirigid_jax.horizon.make_task_cost`: the candidates and its constant arrays, which a
-controller builds once; before stop 29 this was the only figure, named ``host_task_cost_ms``).
+controller builds once; result files written before the split name it ``host_task_cost_ms``).
 """
 
 from __future__ import annotations

@@ -11,10 +11,11 @@ of making the same prediction are sampled round-robin, every call blocked on its
 - ``flag_unread``: the same core compiled with the finiteness flag as a second output, only the
   velocities waited for;
 - ``flag_read``: as ``flag_unread``, and the flag read back to the host (its transfer started at
-  once, then waited for, as :func:`dirigid_jax.predict` does);
+  once, then waited for: what :func:`dirigid_jax.predict` does where a platform cannot place the
+  flag in host memory);
 - ``flag_host``: as ``flag_read``, with the flag placed in pinned host memory by the compiled
   program itself (``jax.device_put(flag, jax.memory.Space.Host)`` inside the jit), so reading it
-  waits for the program and nothing else;
+  waits for the program and nothing else (what :func:`dirigid_jax.predict` does where it can);
 - ``validated``: :func:`dirigid_jax.predict` with a JAX-array twist (shape checks + the flag);
 - ``validated_numpy``: :func:`dirigid_jax.predict` with a NumPy twist (checked on the host, then
   transferred).
