@@ -198,6 +198,13 @@ class ArmIK:
             task = mink.FrameTask(site, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0)
             self.tasks.append(task)
             link_geoms.append(geoms[1:6])  # not the base link (on its pedestal) nor the hand
+        # Each arm's joint ranges, looked up once (the per-step limit flags read them).
+        jids = [
+            np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in arm_names(p)[0]])
+            for p in self.prefixes
+        ]
+        self._lo = [m.jnt_range[j, 0].copy() for j in jids]
+        self._hi = [m.jnt_range[j, 1].copy() for j in jids]
         self.posture = mink.PostureTask(m, cost=posture_cost)
         self.posture.set_target(self.configuration.q.copy())
         speed = {
@@ -295,22 +302,11 @@ class ArmIK:
             max(float(np.linalg.norm(p - tp)), 0.1 * float(np.linalg.norm(_rotation_error(tr, r))))
             for (p, r), (tp, tr) in zip(poses, targets, strict=True)
         )
-        lo = self.model.jnt_range[:, 0]
-        hi = self.model.jnt_range[:, 1]
         at_limit = [
-            bool(np.any((qa <= lo[self._jid(g)] + 1e-3) | (qa >= hi[self._jid(g)] - 1e-3)))
-            for g, qa in enumerate(qs)
+            bool(np.any((qa <= lo + 1e-3) | (qa >= hi - 1e-3)))
+            for qa, lo, hi in zip(qs, self._lo, self._hi, strict=True)
         ]
         return qs, {"pose_error": err, "at_joint_limit": at_limit}
-
-    def _jid(self, g: int) -> np.ndarray:
-        m = self.model
-        return np.array(
-            [
-                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)
-                for j in arm_names(self.prefixes[g])[0]
-            ]
-        )
 
     def reach(
         self,

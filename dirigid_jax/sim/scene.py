@@ -760,21 +760,17 @@ class Scene:
         extra["ik_error"] = info["pose_error"]
         q_old = self._q_cmd
         self._q_cmd = q_new
-        qdot = np.concatenate([(q1 - q0) / self.dt for q0, q1 in zip(q_old, q_new, strict=True)])
-        lead = self._servo_lead()
         qd = [(q1 - q0) / self.dt for q0, q1 in zip(q_old, q_new, strict=True)]
+        qdot = np.concatenate(qd)
+        lead = self._servo_lead()
+        q0_all, q1_all = np.concatenate(q_old), np.concatenate(q_new)
         for s in range(self.substeps):
-            a = s / self.substeps
-            q_ref = [(1 - a) * q0 + a * q1 for q0, q1 in zip(q_old, q_new, strict=True)]
             if not self.is_rope:
+                a = s / self.substeps
+                q_ref = [(1 - a) * q0 + a * q1 for q0, q1 in zip(q_old, q_new, strict=True)]
                 self._prescribe_from_arms(q_ref, qd)
             a1 = (s + 1) / self.substeps
-            d.ctrl[:] = (
-                np.concatenate(
-                    [(1 - a1) * q0 + a1 * q1 for q0, q1 in zip(q_old, q_new, strict=True)]
-                )
-                + lead * qdot
-            )
+            d.ctrl[:] = ((1 - a1) * q0_all + a1 * q1_all) + lead * qdot
             self._physics_step()
         if not self.is_rope:
             self._prescribe_from_arms(q_new, qd)
