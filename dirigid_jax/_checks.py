@@ -122,7 +122,7 @@ def array(
         x = x.astype(float) if isinstance(x, np.ndarray) else jnp.asarray(x, dtype=float)
     if finite and values:
         host = _host(x)
-        if host is not None and not np.all(np.isfinite(host)):
+        if host is not None and not np.isfinite(host).all():
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return jnp.asarray(x) if convert else x
 

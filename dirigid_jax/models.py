@@ -349,7 +349,7 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
     """
     params, obj, state, *rest = args
     if isinstance(t, np.ndarray):
-        if not np.all(np.isfinite(t)):
+        if not np.isfinite(t).all():
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return plain(params, obj, state, t, *rest)
     if isinstance(t, jax.core.Tracer):
