@@ -80,6 +80,20 @@ def array(
     """
     if dims is None:
         dims = {}
+    elif (
+        type(x) is np.ndarray
+        and x.dtype.kind == "f"
+        and len(x.shape) == len(spec)
+        and all(
+            n == (s if isinstance(s, int) else dims.get(s, -1)) and (isinstance(s, int) or n > 0)
+            for n, s in zip(x.shape, spec, strict=True)
+        )
+    ):
+        # The common case -- a float NumPy array whose every size is fixed or already bound --
+        # takes the same checks without the bookkeeping below.
+        if finite and values and not np.isfinite(x).all():
+            raise ValueError(f"{name}: expected finite values, found NaN or inf")
+        return jnp.asarray(x) if convert else x
     # Which argument bound each symbolic size (named in mismatch messages).
     sources: dict[str, str] = dims.setdefault("@sources", {})  # type: ignore[arg-type, assignment]
     if x is None:
