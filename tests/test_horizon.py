@@ -34,6 +34,21 @@ def _rope(rng, slack=0.1):
     return ctrl, dj.ObjectState.create(pts, pos, rot)
 
 
+def _rope_task(ctrl, state, rows, offset, name):
+    """A small coverage task over a test rope: cover points beside its points ``rows``."""
+    from dirigid_jax.tasks import Task
+
+    cover = np.asarray(state.points)[rows] + np.asarray(offset)
+    spec = task_spec(
+        cover=cover,
+        name=name,
+        grid_step=0.04,
+        workspace=((-0.1, -0.15, -0.1), (0.35, 0.15, 0.15)),
+        done_threshold=0.01,
+    )
+    return Task(spec, ctrl.obstacles)
+
+
 def _field_cost(rng, num_p, cover=5, k=3):
     grid = rng.uniform(0.0, 0.3, (cover, 6, 5, 4))
     return hz.TaskCost(
@@ -280,19 +295,9 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
     """The controller's one compiled call (host arrays in, key folded inside) gives exactly
     what :func:`horizon.plan` gives at the state in the plan's precision, for host and JAX
     inputs, call after call (the warm start carried over)."""
-    from dirigid_jax.tasks import Task
-
     rng = np.random.default_rng(7)
     ctrl, state = _rope(rng)
-    cover = np.asarray(state.points)[[3, 6, 9]] + np.array([0.0, 0.05, 0.02])
-    spec = task_spec(
-        cover=cover,
-        name="test-horizon-call",
-        grid_step=0.04,
-        workspace=((-0.1, -0.15, -0.1), (0.35, 0.15, 0.15)),
-        done_threshold=0.01,
-    )
-    task = Task(spec, ctrl.obstacles)
+    task = _rope_task(ctrl, state, [3, 6, 9], [0.0, 0.05, 0.02], "test-horizon-call")
     s = hz.HorizonSettings(horizon=2, substeps=1, iterations=2, num_samples=2, candidates=3)
     host_state = dj.ObjectState.create(
         np.asarray(state.points), np.asarray(state.gripper_pos), np.asarray(state.gripper_rot)
@@ -325,20 +330,10 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
 def test_task_candidates_are_the_task_costs_candidates_and_check_their_count():
     """The public per-call candidate search equals what :func:`make_task_cost` stores: for each
     cover point its K nearest object points by the task's correspondence distance."""
-    from dirigid_jax.tasks import Task
-
     rng = np.random.default_rng(11)
     ctrl, state = _rope(rng)
     pts = np.asarray(state.points)
-    cover = pts[[2, 5, 8]] + np.array([0.0, 0.04, 0.03])
-    spec = task_spec(
-        cover=cover,
-        name="test-task-candidates",
-        grid_step=0.04,
-        workspace=((-0.1, -0.15, -0.1), (0.35, 0.15, 0.15)),
-        done_threshold=0.01,
-    )
-    task = Task(spec, ctrl.obstacles)
+    task = _rope_task(ctrl, state, [2, 5, 8], [0.0, 0.04, 0.03], "test-task-candidates")
     got = hz.task_candidates(task, pts, 3)
     assert got.shape == (3, 3) and got.dtype == np.int32
     np.testing.assert_array_equal(got, np.asarray(hz.make_task_cost(task, pts, 3).candidates))

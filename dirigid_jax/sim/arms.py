@@ -190,21 +190,19 @@ class ArmIK:
         self.sites: list[int] = []
         self.tasks: list[Any] = []
         link_geoms: list[list[str]] = []
+        # Each arm's joint ranges, read once here (the per-step limit flags use them).
+        self._lo: list[np.ndarray] = []
+        self._hi: list[np.ndarray] = []
         for prefix in self.prefixes:
             joints, _, site, geoms = arm_names(prefix)
             ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
             self.qadr.append(np.array([m.jnt_qposadr[i] for i in ids]))
+            self._lo.append(m.jnt_range[ids, 0].copy())
+            self._hi.append(m.jnt_range[ids, 1].copy())
             self.sites.append(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site))
             task = mink.FrameTask(site, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0)
             self.tasks.append(task)
             link_geoms.append(geoms[1:6])  # not the base link (on its pedestal) nor the hand
-        # Each arm's joint ranges, looked up once (the per-step limit flags read them).
-        jids = [
-            np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in arm_names(p)[0]])
-            for p in self.prefixes
-        ]
-        self._lo = [m.jnt_range[j, 0].copy() for j in jids]
-        self._hi = [m.jnt_range[j, 1].copy() for j in jids]
         self.posture = mink.PostureTask(m, cost=posture_cost)
         self.posture.set_target(self.configuration.q.copy())
         speed = {
