@@ -6,7 +6,10 @@ Each option builds the paper-resolution (30 x 50) cloth three ways and measures:
 
 * hanging: cloth-passing-single-pole settled at rest -- ms per control step (zero twist), the
   stretch ratio (Eq. 11) and the largest edge strain;
-* on the table: cloth-accuracy dragged along the table at 0.1 m/s -- ms per control step;
+* on the table: cloth-accuracy dragged along the table at 0.1 m/s -- ms per control step, the
+  solver's iterations per physics step (and how often it stopped at its cap unconverged), and
+  the jitter: the RMS over the unheld points of each step's velocity minus its centred 0.1 s
+  mean (a converged, well-resolved drag is smooth; 0.1 m/s is the drag speed itself);
 * penetration: the single-pole cloth pulled across its pole (0.2 m/s, 1.5 s) and the 20 x 20
   cloth of cloth-covering-two-cylinders dragged down over its cylinders -- the deepest vertex
   centre inside the model-facing obstacle (the contact surface grown by the vertex radius),
@@ -20,22 +23,26 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _timing
 
+from dirigid_jax.obstacles import union
 from dirigid_jax.sim import Scene, scene_config
-from dirigid_jax.sim.scene import _min_distance
 
 OPTIONS = {
-    "membrane E=2e6 (default)": {},
+    "membrane E=2e6, CG (default)": {},
     "membrane + bending (elastic2d=both)": {"elastic2d": "both"},
     "membrane, 5 ms physics step": {"physics_dt": 0.005},
     "membrane E=1e6": {"young": 1e6},
     "membrane, Newton solver": {"solver": "Newton"},
+    "membrane, CG, 200 iterations": {"iterations": 200},
+    "membrane, damping 0.01 s": {"damping": 0.01},
     "edge equality, no elasticity": {"elastic2d": "none", "edge_equality": True},
 }
 
@@ -54,8 +61,39 @@ def _median_ms(scene: Scene, twist: np.ndarray, steps: int) -> float:
     return float(np.median(times) * 1e3)
 
 
-def _depth(scene: Scene, points: np.ndarray) -> float:
-    return float(-_min_distance(scene.model_obstacles, points).min())
+JITTER_WINDOW = 10  # control steps (0.1 s)
+
+
+def _drag(scene: Scene, twist: np.ndarray, steps: int) -> dict:
+    """ms per control step, solver iterations and jitter while dragging (see the module doc)."""
+    free = ~scene.grasp.any(axis=0)
+    points = [scene.observe().points[free]]
+    times, iters, capped = [], [], 0
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        obs = scene.step(twist)
+        times.append(time.perf_counter() - t0)
+        points.append(obs.points[free])
+        n = int(scene.data.solver_niter[0])
+        iters.append(n)
+        capped += n >= scene.model.opt.iterations
+    v = np.diff(np.array(points), axis=0) / scene.dt
+    k = JITTER_WINDOW
+    kernel = np.ones(k) / k
+    mean = np.apply_along_axis(lambda x: np.convolve(x, kernel, mode="same"), 0, v)
+    jitter = (v - mean)[k:-k]
+    return {
+        "table_ms": float(np.median(times) * 1e3),
+        "table_solver_iterations": float(np.median(iters)),
+        "table_steps_at_iteration_cap": capped / steps,
+        "table_jitter_m_s": float(np.sqrt(np.mean(np.sum(jitter**2, axis=-1)))),
+    }
+
+
+def _depth(scene: Scene) -> Callable[[np.ndarray], float]:
+    """The deepest point centre inside the scene's model-facing obstacles (m; < 0: outside)."""
+    sdf = jax.jit(jax.vmap(union(*scene.model_obstacles).sdf))
+    return lambda points: float(-np.min(np.asarray(sdf(points))))
 
 
 def measure(change: dict, steps: int) -> dict:
@@ -71,30 +109,32 @@ def measure(change: dict, steps: int) -> dict:
         "settle_s": getattr(s, "settle_time", None),
     }
     s.reset()
+    depth = _depth(s)
     pull = np.zeros((2, 6))
     pull[:, 0] = -0.2  # across the pole at x = 0
     deepest, after = -np.inf, -np.inf
     for _ in range(150):
         o = s.step(pull)
         if o.health.stretch_ratio <= s.tear_ratio:
-            deepest = max(deepest, _depth(s, o.points))
+            deepest = max(deepest, depth(o.points))
         else:  # MuJoCo does not tear: an overstretched cloth is pulled through the pole
-            after = max(after, _depth(s, o.points))
+            after = max(after, depth(o.points))
     row["pole_penetration_m"] = deepest
     row["pole_penetration_after_tear_m"] = after
     t = _scene("cloth-accuracy", change)
     t.reset()
     drag = np.zeros((2, 6))
     drag[:, 0] = -0.1
-    row["table_ms"] = _median_ms(t, drag, steps)
+    row.update(_drag(t, drag, max(steps, 4 * JITTER_WINDOW)))
     c = _scene("cloth-covering-two-cylinders", change)
     c.reset()
+    depth = _depth(c)
     down = np.zeros((2, 6))
     down[:, 0], down[:, 2] = -0.1, -0.05
     deepest = -np.inf
     for _ in range(100):
         o = c.step(down)
-        deepest = max(deepest, _depth(c, o.points))
+        deepest = max(deepest, depth(o.points))
     row["cylinder_penetration_m"] = deepest
     return row
 
@@ -103,10 +143,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="JSON file to write")
     ap.add_argument("--quick", action="store_true", help="fewer timed steps")
+    ap.add_argument(
+        "--only", nargs="+", metavar="TEXT", help="only the options whose label contains TEXT"
+    )
     args = ap.parse_args(argv)
     steps = 10 if args.quick else 40
     rows = []
     for label, change in OPTIONS.items():
+        if args.only and not any(text in label for text in args.only):
+            continue
         row = {"option": label, "change": change, **measure(change, steps)}
         rows.append(row)
         print(
@@ -114,7 +159,9 @@ def main(argv: list[str] | None = None) -> int:
             f"gamma {row['hanging_stretch_ratio']:.4f}  strain {row['hanging_max_edge_strain']:.2%}  "
             f"pole {row['pole_penetration_m'] * 1000:5.1f} mm (after tear "
             f"{row['pole_penetration_after_tear_m'] * 1000:5.1f})  cyl "
-            f"{row['cylinder_penetration_m'] * 1000:5.1f} mm",
+            f"{row['cylinder_penetration_m'] * 1000:5.1f} mm  jitter {row['table_jitter_m_s']:.4f} m/s "
+            f"(iterations {row['table_solver_iterations']:.0f}, "
+            f"{row['table_steps_at_iteration_cap']:.0%} at the cap)",
             flush=True,
         )
     _timing.write_json(
