@@ -35,13 +35,16 @@ import _timing
 from dirigid_jax.obstacles import union
 from dirigid_jax.sim import Scene, scene_config
 
+# Each option is applied on top of every scene's own settings (the defaults: CG, and Newton for
+# the cloth on the table, cloth-accuracy).
 OPTIONS = {
-    "membrane E=2e6, CG (default)": {},
+    "membrane E=2e6, the scenes' solvers (default)": {},
     "membrane + bending (elastic2d=both)": {"elastic2d": "both"},
     "membrane, 5 ms physics step": {"physics_dt": 0.005},
     "membrane E=1e6": {"young": 1e6},
-    "membrane, Newton solver": {"solver": "Newton"},
-    "membrane, CG, 200 iterations": {"iterations": 200},
+    "membrane, CG everywhere": {"solver": "CG"},
+    "membrane, Newton everywhere": {"solver": "Newton"},
+    "membrane, CG with 200 iterations": {"solver": "CG", "iterations": 200},
     "membrane, damping 0.01 s": {"damping": 0.01},
     "edge equality, no elasticity": {"elastic2d": "none", "edge_equality": True},
 }

@@ -138,7 +138,9 @@ class ClothSpec:
     # Simulation options (the option table in docs/ground_truth.md compares alternatives).
     edge_equality: bool = False  # inextensible edges as equality constraints (else elastic only)
     physics_dt: float = 0.01  # s
-    solver: str = "CG"  # CG (with pyramidal cones MuJoCo preconditions the flex) or Newton
+    # CG (with pyramidal cones MuJoCo preconditions the flex) or Newton (cloth-accuracy: CG
+    # stops at its iteration cap on the table; docs/ground_truth.md, "Options compared").
+    solver: str = "CG"
     iterations: int = 60  # solver iterations (flex metric solve and constraints)
 
     kind = "cloth"

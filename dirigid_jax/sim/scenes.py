@@ -180,7 +180,12 @@ def rope_accuracy(arms: bool, resolution: float) -> SceneConfig:
 
 
 def cloth_accuracy(arms: bool, resolution: float) -> SceneConfig:
-    cloth = ClothSpec(count=(30, 50), size=(0.3, 0.5), origin=(-0.15, -0.25, 0.004))
+    # Newton: dragged on the table, CG stops at its iteration cap on every step and the cloth
+    # jitters at 0.09 m/s; Newton converges in 4-6 iterations and halves that (on the poles and
+    # cylinders CG stays: docs/ground_truth.md, "Options compared").
+    cloth = ClothSpec(
+        count=(30, 50), size=(0.3, 0.5), origin=(-0.15, -0.25, 0.004), solver="Newton"
+    )
     cloth = cloth.with_resolution(resolution)
     obstacles = (table((0.25, 0.0, 0.0), 0.8, 0.7),)
     corners = _cloth_corners(cloth)
