@@ -135,6 +135,26 @@ def test_the_paper_resolution_cloth_hangs_unstretched():
     assert obs.health.stretch_ratio == pytest.approx(gamma, rel=1e-5)
 
 
+def test_the_paper_resolution_cloth_dragged_on_the_table_is_solved_to_convergence_and_smooth():
+    # CG stopped at its iteration cap on every step here and the cloth jittered at 0.092 m/s RMS
+    # (each step's velocity minus its centred 0.1 s mean) under this 0.1 m/s drag; the scene's
+    # Newton solve converges in a few iterations and jitters at 0.050 (docs/ground_truth.md).
+    s = _fresh("cloth-accuracy", resolution=1.0)
+    assert s.num_points == 30 * 50
+    free = ~s.grasp.any(axis=0)
+    drag = np.zeros((2, 6))
+    drag[:, 0] = -0.1
+    pts = [s.observe().points[free]]
+    for _ in range(40):
+        pts.append(s.step(drag).points[free])
+        assert s.data.solver_niter[0] < s.model.opt.iterations, "the solve stopped at its cap"
+    v = np.diff(np.array(pts), axis=0) / s.dt
+    k = 10
+    mean = np.stack([v[i - k // 2 : i + k // 2].mean(axis=0) for i in range(k, len(v) - k)])
+    jitter = float(np.sqrt(np.mean(np.sum((v[k:-k] - mean) ** 2, axis=-1))))
+    assert jitter < 0.07, f"jitter {jitter:.3f} m/s"
+
+
 @pytest.mark.parametrize("name", ["rope-accuracy", "cloth-covering-two-cylinders"])
 def test_resting_points_lie_on_the_model_obstacle_surfaces(name):
     s = _fresh(name)
