@@ -150,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         "--only", nargs="+", metavar="TEXT", help="only the options whose label contains TEXT"
     )
     args = ap.parse_args(argv)
+    if args.only and not any(t in label for label in OPTIONS for t in args.only):
+        ap.error(f"argument --only: no option label contains {' or '.join(args.only)!r}")
     steps = 10 if args.quick else 40
     rows = []
     for label, change in OPTIONS.items():

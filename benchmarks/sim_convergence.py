@@ -75,7 +75,10 @@ def run_object(kind: str, quick: bool) -> dict[str, Any]:
         }
         free = ~np.asarray(log.grasp).any(axis=0)
         runs.append((physics_dt, scene, log.velocities()[:, free], errors, ms, log))
-        print(f"{kind} physics step {physics_dt * 1e3:.2f} ms: {ms:.2f} ms per control step")
+        print(
+            f"{kind} physics step {physics_dt * 1e3:.2f} ms: {ms:.2f} ms per control step",
+            flush=True,
+        )
     ref_v = runs[0][2]
     rows = []
     for physics_dt, scene, v, errors, ms, log in runs:
@@ -104,7 +107,9 @@ def run_object(kind: str, quick: bool) -> dict[str, Any]:
             f" ({r['rms_velocity_difference_to_reference_0.1s']:.4f}) new {r['model_rms_error']['new']:.3f}"
             for p, r in row["phases"].items()
         )
-        print(f"  {physics_dt * 1e3:5.2f} ms  gamma_max {row['gamma_max']:.4f}  {cells}")
+        print(
+            f"  {physics_dt * 1e3:5.2f} ms  gamma_max {row['gamma_max']:.4f}  {cells}", flush=True
+        )
     return {
         "object": kind,
         "scene": runs[0][1].name,
