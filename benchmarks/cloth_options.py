@@ -150,13 +150,16 @@ def main(argv: list[str] | None = None) -> int:
         "--only", nargs="+", metavar="TEXT", help="only the options whose label contains TEXT"
     )
     args = ap.parse_args(argv)
-    if args.only and not any(t in label for label in OPTIONS for t in args.only):
+    chosen = {
+        label: change
+        for label, change in OPTIONS.items()
+        if not args.only or any(text in label for text in args.only)
+    }
+    if not chosen:
         ap.error(f"argument --only: no option label contains {' or '.join(args.only)!r}")
     steps = 10 if args.quick else 40
     rows = []
-    for label, change in OPTIONS.items():
-        if args.only and not any(text in label for text in args.only):
-            continue
+    for label, change in chosen.items():
         row = {"option": label, "change": change, **measure(change, steps)}
         rows.append(row)
         print(

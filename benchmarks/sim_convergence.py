@@ -80,12 +80,13 @@ def run_object(kind: str, quick: bool) -> dict[str, Any]:
             flush=True,
         )
     ref_v = runs[0][2]
+    default_dt = scenes.scene_config(f"{kind}-accuracy", False).obj.physics_dt
     rows = []
     for physics_dt, scene, v, errors, ms, log in runs:
         row: dict[str, Any] = {
             "physics_dt_s": physics_dt,
             "physics_steps_per_control_step": scene.substeps,
-            "default": physics_dt == scenes.scene_config(f"{kind}-accuracy", False).obj.physics_dt,
+            "default": physics_dt == default_dt,
             "ms_per_control_step": ms,
             "gamma_max": float(np.max(log.gamma)),
             "phases": {},

@@ -3,7 +3,6 @@ a JSON file. Nothing else exercises them, and one of them once broke for several
 unnoticed when a helper it used changed."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,11 +14,10 @@ SCRIPTS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if not p.nam
 
 
 def _run(script: str, *args: str, timeout: float) -> subprocess.CompletedProcess:
-    # The child inherits this session's settings (the settled-state cache, XLA_FLAGS).
+    # The child inherits this session's environment (the settled-state cache, XLA_FLAGS).
     return subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / script), *args],
         cwd=ROOT,
-        env=dict(os.environ),
         capture_output=True,
         text=True,
         timeout=timeout,

@@ -9,8 +9,9 @@ Constructs (chosen by measurement on MuJoCo 4.0.1; ``docs/ground_truth.md`` has 
   grasp transmits force *and* torque.
 * **Cloth**: a 2-D ``flexcomp`` with an elastic membrane, ``integrator="discrete"``, CG with
   pyramidal friction cones (MuJoCo then preconditions the flex with a sparse Cholesky factor;
-  Newton for the cloth on the table, where CG stops unconverged at its cap), 10 ms physics steps. Each gripper holds every vertex within the grasp radius rigidly: those
-  vertices are **prescribed** -- their slide DOFs are set to the gripper's pose and twist before
+  Newton for the cloth on the table, where CG stops unconverged at its cap), 10 ms physics
+  steps. Each gripper holds every vertex within the grasp radius rigidly: those vertices are
+  **prescribed** -- their slide DOFs are set to the gripper's pose and twist before
   every physics step (they are 1000x heavier and gravity-compensated, so within a step they do
   not move either). MuJoCo rejects elastic flex vertices on mocap bodies; this keeps the flex's
   vertex bodies simple and the grasp exact.
