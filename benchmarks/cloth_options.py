@@ -14,7 +14,10 @@ Each option builds the paper-resolution (30 x 50) cloth three ways and measures:
   cloth of cloth-covering-two-cylinders dragged down over its cylinders -- the deepest vertex
   centre inside the model-facing obstacle (the contact surface grown by the vertex radius),
   while the cloth is intact (stretch ratio below the scene's tear ratio); beyond it the
-  infinitely strong grippers pull the overstretched cloth through the pole (reported apart).
+  infinitely strong grippers pull the overstretched cloth through the pole (reported apart);
+* at rest: the settled cloth-covering-two-cylinders watched for 3 s with the grippers still --
+  the fastest point speed (a settled start stays below a few mm/s; a stick-slip cycle does not),
+  and, for the pole pull and the cylinder drag, how often the solver stopped at its cap.
 """
 
 from __future__ import annotations
@@ -35,16 +38,24 @@ import _timing
 from dirigid_jax.obstacles import union
 from dirigid_jax.sim import Scene, scene_config
 
-# Each option is applied on top of every scene's own settings (the defaults: CG, and Newton for
-# the cloth on the table, cloth-accuracy).
+# Each option is applied on top of every scene's own settings (the defaults: Newton; impratio 3
+# and contact solimp 0.95 0.99 0.001, except the cloth on the table, cloth-accuracy, which keeps
+# MuJoCo's default contact: impratio 1, solimp 0.9 0.95 0.001).
+MUJOCO_CONTACT = {"impratio": 1.0, "contact_solimp": (0.9, 0.95, 0.001)}
 OPTIONS = {
-    "membrane E=2e6, the scenes' solvers (default)": {},
+    "membrane E=2e6, the scenes' settings (default)": {},
     "membrane + bending (elastic2d=both)": {"elastic2d": "both"},
     "membrane, 5 ms physics step": {"physics_dt": 0.005},
     "membrane E=1e6": {"young": 1e6},
     "membrane, CG everywhere": {"solver": "CG"},
-    "membrane, Newton everywhere": {"solver": "Newton"},
     "membrane, CG with 200 iterations": {"solver": "CG", "iterations": 200},
+    "membrane, CG + MuJoCo's contact everywhere": {"solver": "CG", **MUJOCO_CONTACT},
+    "membrane, MuJoCo's contact everywhere": MUJOCO_CONTACT,
+    "membrane, impratio 10 everywhere": {"impratio": 10.0},
+    "membrane, impratio 3 + solimp 0.95 0.99 everywhere": {
+        "impratio": 3.0,
+        "contact_solimp": (0.95, 0.99, 0.001),
+    },
     "membrane, damping 0.01 s": {"damping": 0.01},
     "edge equality, no elasticity": {"elastic2d": "none", "edge_equality": True},
 }
@@ -65,6 +76,7 @@ def _median_ms(scene: Scene, twist: np.ndarray, steps: int) -> float:
 
 
 JITTER_WINDOW = 10  # control steps (0.1 s)
+REST_STEPS = 300  # control steps (3 s) the settled two-cylinder cloth is watched at rest
 
 
 def _drag(scene: Scene, twist: np.ndarray, steps: int) -> dict:
@@ -99,6 +111,11 @@ def _depth(scene: Scene) -> Callable[[np.ndarray], float]:
     return lambda points: float(-np.min(np.asarray(sdf(points))))
 
 
+def _at_cap(scene: Scene) -> bool:
+    """Whether the last physics step's solver stopped at its iteration cap (unconverged)."""
+    return bool(scene.data.solver_niter[0] >= scene.model.opt.iterations)
+
+
 def measure(change: dict, steps: int) -> dict:
     s = _scene("cloth-passing-single-pole", change)
     obs = s.reset()
@@ -116,13 +133,16 @@ def measure(change: dict, steps: int) -> dict:
     pull = np.zeros((2, 6))
     pull[:, 0] = -0.2  # across the pole at x = 0
     deepest, after = -np.inf, -np.inf
+    capped = []
     for _ in range(150):
         o = s.step(pull)
+        capped.append(_at_cap(s))
         if o.health.stretch_ratio <= s.tear_ratio:
             deepest = max(deepest, depth(o.points))
         else:  # MuJoCo does not tear: an overstretched cloth is pulled through the pole
             after = max(after, depth(o.points))
     row["pole_penetration_m"] = deepest
+    row["pole_steps_at_iteration_cap"] = float(np.mean(capped))
     row["pole_penetration_after_tear_m"] = after
     t = _scene("cloth-accuracy", change)
     t.reset()
@@ -130,15 +150,27 @@ def measure(change: dict, steps: int) -> dict:
     drag[:, 0] = -0.1
     row.update(_drag(t, drag, max(steps, 4 * JITTER_WINDOW)))
     c = _scene("cloth-covering-two-cylinders", change)
+    row["cylinders_settle_s"] = getattr(c, "settle_time", None)  # None: loaded from the cache
+    c.reset()
+    prev = c.observe().points
+    rest_speed = 0.0
+    for _ in range(REST_STEPS):
+        o = c.step(np.zeros((2, 6)))
+        rest_speed = max(rest_speed, float(np.abs(o.points - prev).max()) / c.dt)
+        prev = o.points
+    row["cylinders_rest_max_speed"] = rest_speed
     c.reset()
     depth = _depth(c)
     down = np.zeros((2, 6))
     down[:, 0], down[:, 2] = -0.1, -0.05
     deepest = -np.inf
+    capped = []
     for _ in range(100):
         o = c.step(down)
+        capped.append(_at_cap(c))
         deepest = max(deepest, depth(o.points))
     row["cylinder_penetration_m"] = deepest
+    row["cylinder_steps_at_iteration_cap"] = float(np.mean(capped))
     return row
 
 
@@ -150,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
         "--only", nargs="+", metavar="TEXT", help="only the options whose label contains TEXT"
     )
     args = ap.parse_args(argv)
+    # As the experiments run (the CLI's entry point): the obstacles, and so the MuJoCo geoms
+    # built from them, in float64.
+    jax.config.update("jax_enable_x64", True)
     chosen = {
         label: change
         for label, change in OPTIONS.items()
@@ -168,8 +203,10 @@ def main(argv: list[str] | None = None) -> int:
             f"pole {row['pole_penetration_m'] * 1000:5.1f} mm (after tear "
             f"{row['pole_penetration_after_tear_m'] * 1000:5.1f})  cyl "
             f"{row['cylinder_penetration_m'] * 1000:5.1f} mm  jitter {row['table_jitter_m_s']:.4f} m/s "
-            f"(iterations {row['table_solver_iterations']:.0f}, "
-            f"{row['table_steps_at_iteration_cap']:.0%} at the cap)",
+            f"(iterations {row['table_solver_iterations']:.0f}; at the cap: table "
+            f"{row['table_steps_at_iteration_cap']:.0%}, pole {row['pole_steps_at_iteration_cap']:.0%}, "
+            f"cylinders {row['cylinder_steps_at_iteration_cap']:.0%})  two cylinders at rest: "
+            f"max {row['cylinders_rest_max_speed'] * 1000:.2f} mm/s",
             flush=True,
         )
     _timing.write_json(

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -133,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         "--objects", nargs="+", choices=sorted(STEPS), default=sorted(STEPS), help="objects to run"
     )
     args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)  # as the experiments run: float64 obstacle geometry
     payload = {
         "benchmark": "sim_convergence",
         "machine": _timing.machine(),

@@ -79,6 +79,25 @@ def test_scene_starts_at_rest_and_runs(name, arms):
     np.testing.assert_allclose(obs.health.gripper_penetration, want, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize(
+    "name, arms",
+    [(n, False) for n in SCENE_NAMES] + [("cloth-covering-two-cylinders", True)],
+    ids=lambda v: v if isinstance(v, str) else ("arms" if v else "free"),
+)
+def test_a_settled_start_stays_at_rest(name, arms):
+    # Not only its first step: with the grippers still for 3 s no point speeds up (a stick-slip
+    # cycle -- the two-cylinder cloth under MuJoCo's default contact reached 8-18 mm/s -- or a
+    # slow slide off an obstacle would).
+    s = _fresh(name, arms)
+    prev = s.observe().points
+    fastest = 0.0
+    for _ in range(300):
+        obs = s.step(np.zeros((s.num_grippers, 6)))
+        fastest = max(fastest, float(np.abs(obs.points - prev).max()) / s.dt)
+        prev = obs.points
+    assert fastest < AT_REST, f"moved at {fastest * 1000:.2f} mm/s"
+
+
 def test_rope_buckles_under_an_axial_push():
     s = _fresh("rope-accuracy")
     p0 = s.observe().points
@@ -153,6 +172,27 @@ def test_the_paper_resolution_cloth_dragged_on_the_table_is_solved_to_convergenc
     mean = np.stack([v[i - k // 2 : i + k // 2].mean(axis=0) for i in range(k, len(v) - k)])
     jitter = float(np.sqrt(np.mean(np.sum((v[k:-k] - mean) ** 2, axis=-1))))
     assert jitter < 0.07, f"jitter {jitter:.3f} m/s"
+
+
+@pytest.mark.parametrize(
+    "name, twist",
+    [
+        ("cloth-passing-single-pole", (-0.2, 0.0, 0.0)),  # pulled across its pole
+        ("cloth-covering-two-cylinders", (-0.1, 0.0, -0.05)),  # dragged down over them
+    ],
+)
+def test_cloth_pressed_against_its_obstacles_is_solved_to_convergence(name, twist):
+    # CG stopped at its iteration cap on most of these steps (every step on the cylinders);
+    # Newton converges in a few iterations (docs/ground_truth.md, "Options compared").
+    s = _fresh(name)
+    command = np.zeros((2, 6))
+    command[:, :3] = twist
+    contacts = 0
+    for _ in range(50):
+        s.step(command)
+        contacts += int(s.data.ncon) > 0
+        assert s.data.solver_niter[0] < s.model.opt.iterations, "the solve stopped at its cap"
+    assert contacts >= 25, f"in contact on {contacts} of 50 steps"
 
 
 @pytest.mark.parametrize("name", ["rope-accuracy", "cloth-covering-two-cylinders"])

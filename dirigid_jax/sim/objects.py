@@ -138,10 +138,17 @@ class ClothSpec:
     # Simulation options (the option table in docs/ground_truth.md compares alternatives).
     edge_equality: bool = False  # inextensible edges as equality constraints (else elastic only)
     physics_dt: float = 0.01  # s
-    # CG (with pyramidal cones MuJoCo preconditions the flex) or Newton (cloth-accuracy: CG
-    # stops at its iteration cap on the table; docs/ground_truth.md, "Options compared").
-    solver: str = "CG"
+    # Newton: CG stops unconverged at its iteration cap in contact (every step on the table and
+    # the cylinders, most steps against the pole); Newton converges in a few iterations.
+    solver: str = "Newton"
     iterations: int = 60  # solver iterations (flex metric solve and constraints)
+    # Contact: with MuJoCo's default impedance (0.9 0.95 0.001) and friction as soft as the
+    # normal (impratio 1), the cloth draped over the two cylinders never comes to rest under
+    # Newton (a stick-slip cycle at up to 18 mm/s); stiffer friction (impratio 3) and a
+    # stiffer contact (dmin 0.95, dmax 0.99; MuJoCo averages it with the obstacle's default
+    # in each contact) settle it in 6 s. docs/ground_truth.md, "Options compared".
+    contact_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)  # dmin, dmax, width m
+    impratio: float = 3.0  # MuJoCo's ratio of frictional to normal constraint impedance
 
     kind = "cloth"
 

@@ -294,6 +294,7 @@ class Scene:
         nx, ny = o.count
         sx, sy = o.size[0] / (nx - 1), o.size[1] / (ny - 1)
         edge = '<edge equality="true" solref="0.004 1"/>' if o.edge_equality else ""
+        imp = " ".join(f"{v:g}" for v in o.contact_solimp)
         elastic = (
             f"""<elasticity young="{o.young}" poisson="0" thickness="{o.thickness}"
                   elastic2d="{o.elastic2d}" damping="{o.damping}"/>"""
@@ -304,7 +305,8 @@ class Scene:
 <mujoco model="{self.name}">
   <compiler angle="radian"/>
   <option timestep="{ph}" integrator="discrete" solver="{o.solver}" cone="pyramidal"
-          iterations="{o.iterations}" tolerance="1e-10"/>
+          iterations="{o.iterations}" tolerance="1e-10"
+          impratio="{o.impratio}"/>
   <size memory="512M"/>
   <visual><global offwidth="640" offheight="480"/></visual>
   <worldbody>
@@ -313,7 +315,8 @@ class Scene:
               pos="0 0 0" radius="{o.radius}" dim="2" mass="{o.mass}" rgba="0.2 0.4 0.9 1">
       {elastic}
       {edge}
-      <contact condim="3" solref="0.005 1" friction="{o.friction}" selfcollide="none"/>
+      <contact condim="3" solref="0.005 1" solimp="{imp}" friction="{o.friction}"
+               selfcollide="none"/>
     </flexcomp>
   </worldbody>
 </mujoco>"""

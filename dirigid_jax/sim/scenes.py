@@ -180,11 +180,15 @@ def rope_accuracy(arms: bool, resolution: float) -> SceneConfig:
 
 
 def cloth_accuracy(arms: bool, resolution: float) -> SceneConfig:
-    # Newton: dragged on the table, CG stops at its iteration cap on every step and the cloth
-    # jitters at 0.09 m/s; Newton converges in 4-6 iterations and halves that (on the poles and
-    # cylinders CG stays: docs/ground_truth.md, "Options compared").
+    # MuJoCo's default contact (impratio 1, solimp 0.9 0.95 0.001): lying on the table the
+    # cloth has no stick-slip to cure, and the stiffer friction of the other cloth scenes costs
+    # 30 % more per step here (docs/ground_truth.md, "Options compared").
     cloth = ClothSpec(
-        count=(30, 50), size=(0.3, 0.5), origin=(-0.15, -0.25, 0.004), solver="Newton"
+        count=(30, 50),
+        size=(0.3, 0.5),
+        origin=(-0.15, -0.25, 0.004),
+        contact_solimp=(0.9, 0.95, 0.001),
+        impratio=1.0,
     )
     cloth = cloth.with_resolution(resolution)
     obstacles = (table((0.25, 0.0, 0.0), 0.8, 0.7),)
