@@ -19,6 +19,7 @@ import dirigid_jax as dj
 from dirigid_jax.sim import SCENE_NAMES, make_scene
 from dirigid_jax.sim import render as rd
 from dirigid_jax.sim.arms import arm_names
+from dirigid_jax.sim.objects import ClothSpec
 
 HELD_TOL = 1e-3  # m: held points stay on their gripper (measured: 0 for free grippers)
 MAX_POINT_SPEED = 3.0  # m/s: a scene driven gently never moves faster (no explosion)
@@ -334,6 +335,24 @@ def test_bad_input_is_named():
     other = _fresh("rope-accuracy").save_state()
     with pytest.raises(ValueError, match="state: saved from another scene"):
         s.load_state(other)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"solver": "PGS"}, r"ClothSpec.solver: expected 'CG' or 'Newton'"),
+        ({"impratio": 0.0}, r"ClothSpec.impratio: expected a finite number > 0"),
+        ({"impratio": float("nan")}, r"ClothSpec.impratio"),
+        ({"contact_solimp": (0.9, 0.95)}, r"ClothSpec.contact_solimp: expected \(dmin"),
+        ({"contact_solimp": (0.0, 0.95, 0.001)}, r"contact_solimp\[0\] \(dmin\)"),
+        ({"contact_solimp": (0.95, 0.9, 0.001)}, r"contact_solimp\[1\] \(dmax\).*>= 0.95"),
+        ({"contact_solimp": (0.9, 1.0, 0.001)}, r"contact_solimp\[1\] \(dmax\).*< 1.0"),
+        ({"contact_solimp": (0.9, 0.95, -1.0)}, r"contact_solimp\[2\] \(width\)"),
+    ],
+)
+def test_bad_cloth_solver_settings_are_named(change, match):
+    with pytest.raises(ValueError, match=match):
+        ClothSpec(**change)
 
 
 def test_save_and_load_state_reproduce_steps():

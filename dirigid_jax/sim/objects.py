@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dirigid_jax import geometry
+from dirigid_jax import _checks, geometry
 
 __all__ = ["ClothSpec", "ObjectSpec", "RopeSpec"]
 
@@ -151,6 +151,25 @@ class ClothSpec:
     impratio: float = 3.0  # MuJoCo's ratio of frictional to normal constraint impedance
 
     kind = "cloth"
+
+    def __post_init__(self) -> None:
+        # The solver settings go into MuJoCo's XML, which would clamp or reject bad values
+        # without naming the field; check them here.
+        if self.solver not in ("CG", "Newton"):
+            raise ValueError(
+                f"ClothSpec.solver: expected 'CG' or 'Newton' (PGS does not support flex "
+                f"under the discrete integrator), got {self.solver!r}"
+            )
+        _checks.setting("ClothSpec.impratio", self.impratio, 0.0, strict=True)
+        imp = tuple(self.contact_solimp)
+        if len(imp) != 3:
+            raise ValueError(
+                f"ClothSpec.contact_solimp: expected (dmin, dmax, width), got {self.contact_solimp!r}"
+            )
+        dmin = _checks.setting("ClothSpec.contact_solimp[0] (dmin)", imp[0], 0.0, strict=True)
+        dmax = _checks.setting("ClothSpec.contact_solimp[1] (dmax)", imp[1], dmin, below=1.0)
+        width = _checks.setting("ClothSpec.contact_solimp[2] (width)", imp[2], 0.0, strict=True)
+        object.__setattr__(self, "contact_solimp", (dmin, dmax, width))
 
     def rest_positions(self) -> np.ndarray:
         nx, ny = self.count
