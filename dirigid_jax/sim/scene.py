@@ -3,14 +3,14 @@
 Constructs (chosen by measurement on MuJoCo 4.0.1; ``docs/ground_truth.md`` has the figures):
 
 * **Rope**: a 1-D ``flexcomp`` with ``<elasticity>`` (a discrete elastic rod: bending and
-  torsion), inextensible edges (edge equality, solimp 0.999), ``integrator="discrete"``, Newton,
-  5 ms physics steps. Each gripper **clamps** the rope's last two nodes: they are re-pointed into
+  torsion), inextensible edges (edge equality, solref 5 ms, solimp 0.995),
+  ``integrator="discrete"``, Newton, 2.5 ms physics steps. Each gripper **clamps** the rope's last two nodes: they are re-pointed into
   the gripper body (``<pin>`` removes their DOFs and the twist joint of the clamped edge), so the
   grasp transmits force *and* torque.
-* **Cloth**: a 2-D ``flexcomp`` with an elastic membrane, ``integrator="discrete"``, CG with
-  pyramidal friction cones (MuJoCo then preconditions the flex with a sparse Cholesky factor;
-  Newton for the cloth on the table, where CG stops unconverged at its cap), 10 ms physics
-  steps. Each gripper holds every vertex within the grasp radius rigidly: those vertices are
+* **Cloth**: a 2-D ``flexcomp`` with an elastic membrane, ``integrator="discrete"``, Newton
+  with pyramidal friction cones (CG stops unconverged at its iteration cap in contact), stiffer
+  contacts on obstacles (impratio 3, solimp 0.95 0.99: under MuJoCo's default the draped cloth
+  never comes to rest; the table cloth keeps the default), 10 ms physics steps. Each gripper holds every vertex within the grasp radius rigidly: those vertices are
   **prescribed** -- their slide DOFs are set to the gripper's pose and twist before
   every physics step (they are 1000x heavier and gravity-compensated, so within a step they do
   not move either). MuJoCo rejects elastic flex vertices on mocap bodies; this keeps the flex's
