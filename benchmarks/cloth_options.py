@@ -79,6 +79,11 @@ JITTER_WINDOW = 10  # control steps (0.1 s)
 REST_STEPS = 300  # control steps (3 s) the settled two-cylinder cloth is watched at rest
 
 
+def _at_cap(scene: Scene) -> bool:
+    """Whether the last physics step's solver stopped at its iteration cap (unconverged)."""
+    return bool(scene.data.solver_niter[0] >= scene.model.opt.iterations)
+
+
 def _drag(scene: Scene, twist: np.ndarray, steps: int) -> dict:
     """ms per control step, solver iterations and jitter while dragging (see the module doc)."""
     free = ~scene.grasp.any(axis=0)
@@ -89,9 +94,8 @@ def _drag(scene: Scene, twist: np.ndarray, steps: int) -> dict:
         obs = scene.step(twist)
         times.append(time.perf_counter() - t0)
         points.append(obs.points[free])
-        n = int(scene.data.solver_niter[0])
-        iters.append(n)
-        capped += n >= scene.model.opt.iterations
+        iters.append(int(scene.data.solver_niter[0]))
+        capped += _at_cap(scene)
     v = np.diff(np.array(points), axis=0) / scene.dt
     k = JITTER_WINDOW
     kernel = np.ones(k) / k
@@ -109,11 +113,6 @@ def _depth(scene: Scene) -> Callable[[np.ndarray], float]:
     """The deepest point centre inside the scene's model-facing obstacles (m; < 0: outside)."""
     sdf = jax.jit(jax.vmap(union(*scene.model_obstacles).sdf))
     return lambda points: float(-np.min(np.asarray(sdf(points))))
-
-
-def _at_cap(scene: Scene) -> bool:
-    """Whether the last physics step's solver stopped at its iteration cap (unconverged)."""
-    return bool(scene.data.solver_niter[0] >= scene.model.opt.iterations)
 
 
 def measure(change: dict, steps: int) -> dict:

@@ -294,7 +294,7 @@ class Scene:
         nx, ny = o.count
         sx, sy = o.size[0] / (nx - 1), o.size[1] / (ny - 1)
         edge = '<edge equality="true" solref="0.004 1"/>' if o.edge_equality else ""
-        imp = " ".join(repr(float(v)) for v in o.contact_solimp)
+        imp = " ".join(map(repr, o.contact_solimp))  # floats: ClothSpec checked them
         elastic = (
             f"""<elasticity young="{o.young}" poisson="0" thickness="{o.thickness}"
                   elastic2d="{o.elastic2d}" damping="{o.damping}"/>"""
