@@ -7,6 +7,7 @@ obstacle surfaces, the paper-resolution cloth hangs unstretched, the arms track 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from types import SimpleNamespace
 
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 
 import dirigid_jax as dj
-from dirigid_jax.sim import SCENE_NAMES, make_scene
+from dirigid_jax.sim import SCENE_NAMES, Scene, make_scene, scene_config
 from dirigid_jax.sim import render as rd
 from dirigid_jax.sim.arms import arm_names
 from dirigid_jax.sim.objects import ClothSpec
@@ -217,6 +218,81 @@ def test_resting_points_lie_on_the_model_obstacle_surfaces(name):
         assert np.all(g <= b + 1e-12)
         if isinstance(bare, (dj.obstacles.Plane, dj.obstacles.Sphere, dj.obstacles.Capsule)):
             np.testing.assert_allclose(g, b, atol=1e-12)
+
+
+def _table_contacts(model, data):
+    """(positions, distances, normals) of the contacts in ``data``, the normal from the table."""
+    pos = np.array([data.contact.pos[i] for i in range(data.ncon)])
+    dist = np.array(data.contact.dist[: data.ncon])
+    normal = np.array([data.contact.frame[i][:3] for i in range(data.ncon)])
+    table = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "obstacle0")
+    flip = np.array([data.contact.geom[i][0] != table for i in range(data.ncon)])
+    return pos, dist, np.where(flip[:, None], -normal, normal)
+
+
+def test_vertex_spheres_touch_the_table_where_the_rope_elements_do_without_duplicates():
+    # rope-accuracy touches its table through one sphere per node (SceneConfig.vertex_contact);
+    # the same state under the flex's own capsule elements has the same contacts, each interior
+    # node reported twice (once per capsule sharing it).
+    s = _fresh("rope-accuracy")
+    for k in range(60):
+        t = np.zeros((1, 6))
+        t[0, 0], t[0, 1], t[0, 5] = 0.05, 0.03 * np.cos(0.05 * k), 0.5
+        obs = s.step(t)
+    assert np.all(obs.contacts.geoms.min(axis=1) == -1), "contacts report the object as -1"
+    elements = Scene(dataclasses.replace(s.config, vertex_contact=()))
+    d = mujoco.MjData(elements.model)
+    mujoco.mj_setState(
+        elements.model, d, s.save_state()["physics"], mujoco.mjtState.mjSTATE_INTEGRATION
+    )
+    for f in (mujoco.mj_kinematics, mujoco.mj_flex, mujoco.mj_collision):
+        f(elements.model, d)
+    np.testing.assert_allclose(d.flexvert_xpos, obs.points, atol=1e-12)
+    pe, de, ne = _table_contacts(elements.model, d)
+    ps, ds, ns = _table_contacts(s.model, s.data)
+    assert len(ps) >= 25, f"the rope touches the table at {len(ps)} nodes"
+    assert len(np.unique(ps.round(9), axis=0)) == len(ps), "one contact per node"
+    assert len(pe) >= 1.8 * len(ps), f"{len(pe)} element contacts for {len(ps)} nodes"
+    gap = np.linalg.norm(pe[:, None] - ps[None], axis=2)
+    assert gap.min(axis=0).max() < 1e-12, "a sphere contact the elements do not have"
+    near = gap.argmin(axis=1)
+    deep = de < -1e-9  # exact touches (dist ~ 1e-18) may fall either side of zero
+    assert gap.min(axis=1)[deep].max() < 1e-12, "an element contact the spheres do not have"
+    np.testing.assert_allclose(de[deep], ds[near[deep]], atol=1e-12)
+    np.testing.assert_allclose(ne[deep], ns[near[deep]], atol=1e-12)
+
+
+def test_a_rope_past_the_table_edge_is_flagged():
+    s = _fresh("rope-accuracy")
+    pull = np.zeros((1, 6))
+    pull[0, 0] = -0.5  # toward the table's edge at x = -1.0: the gripper reaches it after 1.24 s
+    flagged = []
+    for _ in range(150):
+        obs = s.step(pull)
+        flagged.append(obs.health.warnings.get("vertex_contact_off_face", 0))
+    first = int(np.argmax(np.asarray(flagged) > 0))
+    # Flagged: nodes past the edge near enough to the table (an element's length plus the
+    # radius) that an element could touch the edge between its spheres.
+    reach = s.spec_object.spacing + s.spec_object.radius
+    near = np.asarray(jax.vmap(s.obstacles[0].sdf)(obs.points)) < reach
+    past = int(np.sum((obs.points[:, 0] < -1.0) & near))
+    assert past >= 1 and flagged[-1] == past, f"{past} nodes past the edge, {flagged[-1]} flagged"
+    assert not any(flagged[:100]), f"flagged at step {first} with every node over the table"
+    assert "warning:vertex_contact_off_face" in obs.health.flags()
+
+
+@pytest.mark.parametrize(
+    "index, match",
+    [
+        ((1,), r"vertex_contact: obstacle 1 must be a plane or a box with its \+z face up"),
+        ((7,), r"vertex_contact: expected obstacle indices in \[0, 2\)"),
+        ((True,), r"vertex_contact: expected obstacle indices"),
+    ],
+)
+def test_bad_vertex_contact_obstacles_are_named(index, match):
+    cfg = scene_config("rope-wrapping-cylinder", False, 1.0)  # table, cylinder
+    with pytest.raises(ValueError, match=match):
+        Scene(dataclasses.replace(cfg, vertex_contact=index))
 
 
 @pytest.mark.parametrize("name", ["rope-wrapping-cylinder", "cloth-covering-two-cylinders"])

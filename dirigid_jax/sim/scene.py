@@ -81,7 +81,10 @@ SETTLE_SPEED = 2e-3  # m/s: settled when every point is slower than this ...
 SETTLE_HOLD = 0.2  # s: ... for this long
 SETTLE_MAX = 20.0  # s
 SETTLE_DRAG_FACTOR = 10.0  # the air drag is this much stronger while settling
-SIM_VERSION = "3"  # bump when the construction changes (invalidates cached settled states)
+# Collision bit of the obstacles in ``SceneConfig.vertex_contact`` and of the object's vertex
+# spheres that touch them (everything else keeps MuJoCo's default bit 1).
+VERTEX_CONTACT_BIT = 2
+SIM_VERSION = "4"  # bump when the construction changes (invalidates cached settled states)
 
 
 def cache_dir() -> Path:
@@ -111,6 +114,14 @@ class SceneConfig:
     # 1.0). MuJoCo uses the larger of the two coefficients in a contact, so the object's own
     # coefficient is kept low and each surface sets its pair's friction.
     frictions: tuple[float, ...] = ()
+    # Indices of obstacles (boxes with an upward top face, or planes) that the object touches
+    # through one sphere per vertex instead of its flex elements. On a face the two are the
+    # same contact geometry -- the deepest point of a capsule or triangle of radius r on a flat
+    # face is one of its vertex spheres -- but the elements report each vertex once per element
+    # that shares it (2x for the rope, 6x for the cloth), and those duplicate rows are most of a
+    # table scene's cost. Exact while every vertex lies over the face; a point past its edge is
+    # reported as the health warning ``vertex_contact_off_face``.
+    vertex_contact: tuple[int, ...] = ()
 
 
 @dataclass
@@ -120,7 +131,9 @@ class Health:
     stretch_ratio: float  # Eq. 11 over all pairs
     grasp_error: float  # m, largest distance of a held point from where its gripper holds it
     gripper_penetration: np.ndarray  # (G,) m, depth of the gripper centre in an obstacle (> 0: in)
-    warnings: dict[str, int] = field(default_factory=dict)  # new MuJoCo warnings this step
+    # New MuJoCo warnings this step, and the scene's own: ``vertex_contact_off_face`` (points past
+    # the edge of a face touched through vertex spheres, SceneConfig.vertex_contact).
+    warnings: dict[str, int] = field(default_factory=dict)
     tear: bool = False  # stretch ratio above the scene's tear ratio
     impossible: bool = False  # a gripper was driven into an obstacle
     clipped: bool = False  # the command was clipped (arm joint limits, or speed limits)
@@ -224,6 +237,7 @@ class Scene:
         self.obstacles = tuple(ob.as_primitives(config.obstacles))
         self.model_obstacles = tuple(inflate(p, config.obj.radius) for p in self.obstacles)
         self._obstacles_np = _numpy_primitives(self.obstacles)
+        self._vertex_contact = _check_vertex_contact(config.vertex_contact, self.obstacles)
         self.rest_positions = config.obj.rest_positions()
         self.rest_distances = config.obj.rest_distances()
         self.edges = config.obj.edges()
@@ -341,7 +355,9 @@ class Scene:
             floor.rgba = [0.85, 0.85, 0.85, 1.0]
         frictions = self.config.frictions or (0.5,) * len(self.obstacles)
         for k, (prim, mu) in enumerate(zip(self.obstacles, frictions, strict=True)):
-            add_obstacle_geom(spec.worldbody, prim, f"obstacle{k}", friction=mu)
+            g = add_obstacle_geom(spec.worldbody, prim, f"obstacle{k}", friction=mu)
+            if k in self._vertex_contact:
+                g.contype = g.conaffinity = VERTEX_CONTACT_BIT
         self._gripper_bodies: list[str] = []
         self._ik: ArmIK | None = None
         if self.arms:
@@ -378,6 +394,8 @@ class Scene:
                     vert[vi] = self._held_offsets[g][k]
             flex.vertbody = vb
             flex.vert = vert.ravel()
+        if self._vertex_contact:
+            _add_vertex_spheres(spec, flex, vb, vert)
         self.mjspec = spec
         with warnings.catch_warnings():
             # MuJoCo 4.0.1 warns that an elastic cloth "has no equality constraints or passive
@@ -429,6 +447,13 @@ class Scene:
         self._geom_names = [
             mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or f"geom{i}" for i in range(m.ngeom)
         ]
+        # The vertex spheres are the object: contacts report them as -1, like the flex.
+        self._object_geom = np.zeros(m.ngeom + 1, dtype=bool)
+        for i, n in enumerate(self._geom_names):
+            self._object_geom[i] = n.startswith("vertex_sphere")
+        self._vc_np = tuple(self._obstacles_np[k] for k in self._vertex_contact)
+        self._vc_reach = float(np.max(np.linalg.norm(np.diff(rest[ev], axis=1)[:, 0], axis=1)))
+        self._vc_reach += float(self.spec_object.radius)
         self._model_hash = _model_hash(m, self, SIM_VERSION)
 
     def _held_mask(self) -> np.ndarray:
@@ -608,8 +633,11 @@ class Scene:
         """The current instant: points, gripper poses, realised twists, contacts, health."""
         d = self.data
         pos, rot = self._hand_poses()
+        geoms = np.asarray(d.contact.geom[: d.ncon]).copy()
+        if self._vertex_contact:
+            geoms[self._object_geom[geoms]] = -1  # index -1 reads the last entry: False
         contacts = Contacts(
-            np.asarray(d.contact.geom[: d.ncon]).copy(),
+            geoms,
             np.asarray(d.contact.dist[: d.ncon]).copy(),
             self._geom_names,
         )
@@ -647,11 +675,16 @@ class Scene:
         new = counts - self._warnings
         self._warnings = counts
         extra = self._last_health_extra
+        warned = {_WARNING_NAMES.get(int(i), str(i)): int(new[i]) for i in np.flatnonzero(new)}
+        if self._vc_np:
+            off = _off_face(self._vc_np, points, self._vc_reach)
+            if off:
+                warned["vertex_contact_off_face"] = off
         return Health(
             stretch_ratio=gamma,
             grasp_error=err,
             gripper_penetration=pen,
-            warnings={_WARNING_NAMES.get(int(i), str(i)): int(new[i]) for i in np.flatnonzero(new)},
+            warnings=warned,
             tear=gamma > self.tear_ratio,
             impossible=bool(np.any(pen > 0)),
             clipped=bool(extra.get("clipped", False)),
@@ -851,6 +884,69 @@ def _numpy_primitives(prims: tuple[Any, ...]) -> tuple[_NumpyPrimitive, ...]:
         )
         for p in prims
     )
+
+
+def _check_vertex_contact(indices: Any, prims: tuple[Any, ...]) -> tuple[int, ...]:
+    """Validate ``SceneConfig.vertex_contact``: indices of planes or of boxes whose local +z
+    face points up (a table top)."""
+    out = []
+    for k in tuple(indices):
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < len(prims):
+            raise ValueError(
+                f"vertex_contact: expected obstacle indices in [0, {len(prims)}), got {indices!r}"
+            )
+        p = prims[int(k)]
+        up = isinstance(p, ob.Box) and float(np.asarray(p.rotation, dtype=float)[2, 2]) > 1 - 1e-9
+        if not (isinstance(p, ob.Plane) or up):
+            raise ValueError(
+                f"vertex_contact: obstacle {k} must be a plane or a box with its +z face up "
+                f"(a table top), got {type(p).__name__}"
+            )
+        out.append(int(k))
+    return tuple(sorted(set(out)))
+
+
+def _add_vertex_spheres(
+    spec: mujoco.MjSpec, flex: Any, vertbody: list[str], vert: np.ndarray
+) -> None:
+    """One massless, invisible sphere of the flex's radius and contact parameters at every flex
+    vertex (in its vertex body, or at its offset in the gripper body that clamps it), touching
+    only the obstacles of bit ``VERTEX_CONTACT_BIT``."""
+    if vert.size == 0:  # every vertex at its body's origin
+        vert = np.zeros((len(vertbody), 3))
+    for i, body in enumerate(vertbody):
+        g = spec.body(body).add_geom()
+        g.name = f"vertex_sphere{i}"
+        g.type = mujoco.mjtGeom.mjGEOM_SPHERE
+        g.size = [float(flex.radius), 0.0, 0.0]
+        g.pos = vert[i]
+        g.mass = 0.0
+        g.rgba = [0.0, 0.0, 0.0, 0.0]
+        g.group = 5
+        g.contype = VERTEX_CONTACT_BIT
+        g.conaffinity = 0
+        g.condim = int(flex.condim)
+        g.friction = list(flex.friction)
+        g.solref = list(flex.solref)
+        g.solimp = list(flex.solimp)
+        g.solmix = float(flex.solmix)
+        g.priority = int(flex.priority)
+        g.margin = float(flex.margin)
+        g.gap = float(flex.gap)
+
+
+def _off_face(prims: tuple[_NumpyPrimitive, ...], x: np.ndarray, reach: float) -> int:
+    """How many points (N, 3) are past the edge of a vertex-contact box's top face and within
+    ``reach`` of the box: there an element could touch the edge between its vertex spheres."""
+    count = 0
+    for p in prims:
+        if p.kind is not ob.Box:
+            continue  # a plane has no edge
+        f = p.f
+        local = (x - f["center"]) @ f["rotation"]
+        outside = np.any(np.abs(local[:, :2]) > f["half_extents"][:2], axis=1)
+        count += int(np.sum(outside & (_sdf_numpy(p, x) < reach)))
+    return count
 
 
 def _min_distance(prims: tuple[_NumpyPrimitive, ...], x: np.ndarray) -> np.ndarray:

@@ -173,6 +173,7 @@ def rope_accuracy(arms: bool, resolution: float) -> SceneConfig:
         obstacles,
         gamma_s=1.10,
         frictions=(TABLE_FRICTION,),
+        vertex_contact=(0,),
         arms=arms,
         arm_bases=(((-0.38, -0.45, 0.0), np.pi / 2),),
         pedestal_bottom=-0.75,
