@@ -1,6 +1,6 @@
 """Time-step convergence of the ground truth: how much the true velocities move with the physics step.
 
-    python benchmarks/sim_convergence.py --out FILE.json [--quick] [--objects rope cloth]
+    python benchmarks/sim_convergence.py --out FILE.json [--quick] [--objects rope cloth] [--update]
 
 The accuracy experiment's scripted motion (pull, turn, pull back; ``dirigid_jax.experiments.
 accuracy``) is run on its scene (``rope-accuracy``, ``cloth-accuracy``, free grippers) at several
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -133,13 +134,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--objects", nargs="+", choices=sorted(STEPS), default=sorted(STEPS), help="objects to run"
     )
+    ap.add_argument(
+        "--update",
+        action="store_true",
+        help="keep the other objects' rows of an existing --out file (each row says when it ran)",
+    )
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)  # as the experiments run: float64 obstacle geometry
+    kept = []
+    if args.update and Path(args.out).exists():
+        old = json.loads(Path(args.out).read_text())
+        kept = [o for o in old.get("objects", []) if o.get("object") not in args.objects]
+        for o in kept:
+            o.setdefault("ran", "an earlier run of this file")
+    ran = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    new = [run_object(kind, args.quick) for kind in sorted(args.objects, reverse=True)]
+    for o in new:
+        o["ran"] = ran
     payload = {
         "benchmark": "sim_convergence",
         "machine": _timing.machine(),
         "window_control_steps": WINDOW,
-        "objects": [run_object(kind, args.quick) for kind in sorted(args.objects, reverse=True)],
+        "objects": sorted(kept + new, key=lambda o: o["object"], reverse=True),
     }
     _timing.write_json(args.out, payload)
     return 0

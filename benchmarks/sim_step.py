@@ -4,7 +4,8 @@
 
 Every scene, free grippers and iiwa-style arms, C MuJoCo with elastic flexes (the 0.3 x 0.5 m
 cloths at the paper's 30 x 50), each at rest (zero twist: a hanging cloth) and moving (a gentle
-twist). The cases are timed in ``--rounds`` round-robin passes (every case once per pass, each
+twist), and beside each scene that touches a table through vertex spheres the same scene
+touching it through the flex's elements (``SceneConfig.vertex_contact``). The cases are timed in ``--rounds`` round-robin passes (every case once per pass, each
 from its settled start), and the JSON gives the median over the passes of each pass's median,
 with every pass's figure beside it: one pass catches the shared machine's slow moments. With
 ``--mjx-batch N`` also the MJX capsule-chain rope (29 links): N copies stepped
@@ -15,6 +16,7 @@ figures (0.686 ms rope, 19.29 ms cloth of 1500 nodes) sit alongside, with our ra
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -25,9 +27,19 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _timing
 
-from dirigid_jax.sim import SCENE_NAMES, make_scene
+from dirigid_jax.sim import SCENE_NAMES, Scene, scene_config
 
 PAPER_BULLET_MS = {"rope": 0.686, "cloth_1500_nodes": 19.29}
+
+
+ELEMENTS = "table touched by the flex's elements"
+
+
+def _scene(name: str, arms: bool, variant: str) -> Scene:
+    cfg = scene_config(name, arms, 1.0)
+    if variant == ELEMENTS:
+        cfg = dataclasses.replace(cfg, vertex_contact=())
+    return Scene(cfg)
 
 
 def _median_ms(scene, twist_fn, steps: int) -> float:  # type: ignore[no-untyped-def]
@@ -125,8 +137,16 @@ def main(argv=None) -> int:
     rounds = 1 if args.quick else args.rounds
     cases = []
     if not args.no_flex:
-        keys = [(name, arms) for name in SCENE_NAMES for arms in (False, True)]
-        scenes = {k: make_scene(k[0], arms=k[1]) for k in keys}
+        keys = [(name, arms, "") for name in SCENE_NAMES for arms in (False, True)]
+        # Beside each scene that touches a face through vertex spheres, the same scene touching
+        # it through the flex's elements (MuJoCo's own contacts, duplicates included).
+        keys += [
+            (name, arms, ELEMENTS)
+            for name in SCENE_NAMES
+            if scene_config(name, False, 1.0).vertex_contact
+            for arms in (False, True)
+        ]
+        scenes = {k: _scene(*k) for k in keys}
         rest: dict = {k: [] for k in keys}
         moving: dict = {k: [] for k in keys}
         for r in range(rounds):
@@ -137,9 +157,12 @@ def main(argv=None) -> int:
             print(f"pass {r + 1} of {rounds} done", flush=True)
         for k in keys:
             row = case_row(k[0], k[1], scenes[k], rest[k], moving[k])
+            if k[2]:
+                row["variant"] = k[2]
             cases.append(row)
+            label = f"{k[0]} [{k[2]}]" if k[2] else k[0]
             print(
-                f"{k[0]:30s} arms={k[1]!s:5s} P={row['points']:4d} "
+                f"{label:30s} arms={k[1]!s:5s} P={row['points']:4d} "
                 f"at rest {row['ms_per_control_step_at_rest']:7.2f} ms, moving "
                 f"{row['ms_per_control_step_moving']:7.2f} ms / control step "
                 f"(passes {' '.join(f'{x:.2f}' for x in moving[k])}; "

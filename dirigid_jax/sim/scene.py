@@ -84,7 +84,7 @@ SETTLE_DRAG_FACTOR = 10.0  # the air drag is this much stronger while settling
 # Collision bit of the obstacles in ``SceneConfig.vertex_contact`` and of the object's vertex
 # spheres that touch them (everything else keeps MuJoCo's default bit 1).
 VERTEX_CONTACT_BIT = 2
-SIM_VERSION = "4"  # bump when the construction changes (invalidates cached settled states)
+SIM_VERSION = "3"  # bump when the construction changes (invalidates cached settled states)
 
 
 def cache_dir() -> Path:
