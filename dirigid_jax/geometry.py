@@ -228,6 +228,10 @@ def grasp_geometry(rest_distances: Float[Array, "P P"], grasp: Bool[Array, "G P"
 # Default temperature of :func:`soft_stretch_ratio` (dimensionless, in units of the ratio): the
 # log-sum-exp exceeds the true maximum by at most T log(P^2) (0.015 for a 1500-point cloth).
 SOFT_STRETCH_TEMPERATURE = 1e-3
+# Up to this many row blocks, stretch_ratio_core visits each pair of the symmetric rest matrix
+# once through static slices (unrolled: the program grows with the block count); beyond, a
+# loop over full rows.
+MAX_TRIANGLE_BLOCKS = 16
 
 
 def _pair_squares(
@@ -274,7 +278,9 @@ def _row_blocks(num: int, chunk: int) -> Int[Array, "B C"]:
 def stretch_ratio_core(
     points: Float[Array, "P 3"], rest_distances: Float[Array, "P P"], chunk: int = 256
 ) -> Float[Array, ""]:
-    """max_{i != j} |p_i - p_j| / rest[i, j] (Eq. 11), ``chunk`` rows at a time (pure, no checks).
+    """max_{i != j} |p_i - p_j| / rest[i, j] (Eq. 11), ``chunk`` rows at a time (pure, no checks;
+    ``rest_distances`` symmetric, as every validated object's is: up to
+    ``MAX_TRIANGLE_BLOCKS`` blocks only the pairs i <= j are visited).
 
     Memory is O(chunk * P); distances from one matrix product per block on centred points
     (see :func:`_pair_squares` for the rounding bound). The gradient is the subgradient of the
@@ -284,16 +290,32 @@ def stretch_ratio_core(
     """
     p, sq = _centred(points)
     rest = jnp.asarray(rest_distances).astype(p.dtype)
-    blocks = _row_blocks(p.shape[0], chunk)
+    num = p.shape[0]
+    c = max(1, min(int(chunk), num))
 
-    def block(idx: Int[Array, " C"]) -> Float[Array, ""]:
+    def squared_ratio(d2: Array, r: Array, ok: Array) -> Array:
         # The squared ratio |p_i - p_j|^2 / rest^2 per pair and one square root of the
         # maximum: no root per pair (1.6x faster at P = 1500 on the CPU, measured); the
         # maximum and its (sub)gradient are those of the ratio itself.
-        d2, r, ok = _pair_squares(p, sq, rest, idx)
         return jnp.max(jnp.where(ok, jnp.maximum(d2, 0.0) / jnp.where(ok, r * r, 1.0), 0.0))
 
-    return safe_sqrt(jnp.max(jax.lax.map(block, blocks)))
+    if -(-num // c) <= MAX_TRIANGLE_BLOCKS:
+        # The pairs of a symmetric matrix once: row block [a, b) against the columns from a on,
+        # each block a static slice (no gather). Half the reads and the arithmetic of the full
+        # rows: at P = 1500, 0.57x (float32) and 0.83x (float64) the time of the full-row
+        # loop below, identical value and gradient (benchmarks/model_eval.py, "stretch").
+        best = []
+        for a in range(0, num, c):
+            b = min(a + c, num)
+            d2 = sq[a:b, None] + sq[None, a:] - 2.0 * (p[a:b] @ p[a:].T)
+            r = rest[a:b, a:]
+            best.append(squared_ratio(d2, r, r > 0))
+        return safe_sqrt(jnp.max(jnp.stack(best)))
+
+    def block(idx: Int[Array, " C"]) -> Float[Array, ""]:
+        return squared_ratio(*_pair_squares(p, sq, rest, idx))
+
+    return safe_sqrt(jnp.max(jax.lax.map(block, _row_blocks(num, c))))
 
 
 def soft_stretch_ratio_core(

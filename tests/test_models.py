@@ -108,6 +108,17 @@ def test_stretch_ratio_matches_reference_and_chunks():
     for chunk in (1, 7, 30, 256):
         got = float(dj.stretch_ratio(pts, rest, chunk=chunk))
         assert abs(got - want) < REFERENCE_TOL
+    # Few blocks: each pair once, through static triangle slices; many blocks (chunk 1 here):
+    # the loop over full rows. Same value and the same (sub)gradient.
+    from dirigid_jax.geometry import MAX_TRIANGLE_BLOCKS, stretch_ratio_core
+
+    assert len(pts) > MAX_TRIANGLE_BLOCKS >= -(-len(pts) // 7)
+    grads = [
+        np.asarray(jax.grad(stretch_ratio_core)(jnp.asarray(pts), jnp.asarray(rest), chunk))
+        for chunk in (1, 7)
+    ]
+    np.testing.assert_allclose(grads[0], grads[1], rtol=0, atol=1e-12)
+    assert np.abs(grads[0]).max() > 0
 
 
 # ---------------------------------------------------------------------------------------------
