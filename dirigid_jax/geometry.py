@@ -302,8 +302,9 @@ def stretch_ratio_core(
     if -(-num // c) <= MAX_TRIANGLE_BLOCKS:
         # The pairs of a symmetric matrix once: row block [a, b) against the columns from a on,
         # each block a static slice (no gather). Half the reads and the arithmetic of the full
-        # rows: at P = 1500, 0.57x (float32) and 0.83x (float64) the time of the full-row
-        # loop below, identical value and gradient (benchmarks/model_eval.py, "stretch").
+        # rows: at P = 1500, 0.61x (float32) and 0.78x (float64) the time of the full-row loop
+        # below, 0.19x / 0.26x with the gradient; the same value, the gradient the same to
+        # rounding (benchmarks/stretch_ratio.py).
         best = []
         for a in range(0, num, c):
             b = min(a + c, num)
