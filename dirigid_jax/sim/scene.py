@@ -6,7 +6,9 @@ Constructs (chosen by measurement on MuJoCo 4.0.1; ``docs/ground_truth.md`` has 
   torsion), inextensible edges (edge equality, solref 5 ms, solimp 0.995),
   ``integrator="discrete"``, Newton, 2.5 ms physics steps. Each gripper **clamps** the rope's last two nodes: they are re-pointed into
   the gripper body (``<pin>`` removes their DOFs and the twist joint of the clamped edge), so the
-  grasp transmits force *and* torque.
+  grasp transmits force *and* torque. Where it lies on a table throughout (rope-accuracy) it
+  touches the table through one sphere per node (``SceneConfig.vertex_contact``): the capsules'
+  contact geometry on a face, without the duplicate contact of every interior node.
 * **Cloth**: a 2-D ``flexcomp`` with an elastic membrane, ``integrator="discrete"``, Newton
   with pyramidal friction cones (CG stops unconverged at its iteration cap in contact), stiffer
   contacts on obstacles (impratio 3, solimp 0.95 0.99: under MuJoCo's default the draped cloth
