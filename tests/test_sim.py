@@ -287,6 +287,7 @@ def test_a_rope_past_the_table_edge_is_flagged():
         ((1,), r"vertex_contact: obstacle 1 must be a plane or a box with its \+z face up"),
         ((7,), r"vertex_contact: expected obstacle indices in \[0, 2\)"),
         ((True,), r"vertex_contact: expected obstacle indices"),
+        (0, r"vertex_contact: expected a tuple of obstacle indices, got 0"),
     ],
 )
 def test_bad_vertex_contact_obstacles_are_named(index, match):

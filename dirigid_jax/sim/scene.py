@@ -120,9 +120,10 @@ class SceneConfig:
     # through one sphere per vertex instead of its flex elements. On a face the two are the
     # same contact geometry -- the deepest point of a capsule or triangle of radius r on a flat
     # face is one of its vertex spheres -- but the elements report each vertex once per element
-    # that shares it (2x for the rope, 6x for the cloth), and those duplicate rows are most of a
-    # table scene's cost. Exact while every vertex lies over the face; a point past its edge is
-    # reported as the health warning ``vertex_contact_off_face``.
+    # that shares it (2x for the rope, up to 6x for the cloth); for the rope on its table those
+    # duplicate rows cost a third of a moving step and added a per-step vibration
+    # (docs/ground_truth.md). Exact while every vertex lies over the face; a point past its edge
+    # is reported as the health warning ``vertex_contact_off_face``.
     vertex_contact: tuple[int, ...] = ()
 
 
@@ -891,8 +892,10 @@ def _numpy_primitives(prims: tuple[Any, ...]) -> tuple[_NumpyPrimitive, ...]:
 def _check_vertex_contact(indices: Any, prims: tuple[Any, ...]) -> tuple[int, ...]:
     """Validate ``SceneConfig.vertex_contact``: indices of planes or of boxes whose local +z
     face points up (a table top)."""
+    if not isinstance(indices, (tuple, list)):
+        raise ValueError(f"vertex_contact: expected a tuple of obstacle indices, got {indices!r}")
     out = []
-    for k in tuple(indices):
+    for k in indices:
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < len(prims):
             raise ValueError(
                 f"vertex_contact: expected obstacle indices in [0, {len(prims)}), got {indices!r}"
