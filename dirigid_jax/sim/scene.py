@@ -950,7 +950,8 @@ def _off_face(prims: tuple[_NumpyPrimitive, ...], x: np.ndarray, reach: float) -
         f = p.f
         local = (x - f["center"]) @ f["rotation"]
         outside = np.any(np.abs(local[:, :2]) > f["half_extents"][:2], axis=1)
-        count += int(np.sum(outside & (_sdf_numpy(p, x) < reach)))
+        if outside.any():  # the common case, every point over the face, stops here
+            count += int(np.sum(_sdf_numpy(p, x[outside]) < reach))
     return count
 
 
