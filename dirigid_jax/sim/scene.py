@@ -455,8 +455,8 @@ class Scene:
         for i, n in enumerate(self._geom_names):
             self._object_geom[i] = n.startswith("vertex_sphere")
         self._vc_np = tuple(self._obstacles_np[k] for k in self._vertex_contact)
-        self._vc_reach = float(np.max(np.linalg.norm(np.diff(rest[ev], axis=1)[:, 0], axis=1)))
-        self._vc_reach += float(self.spec_object.radius)
+        # An element reaches an edge from a vertex up to its rest length plus the radius away.
+        self._vc_reach = float(lengths.max()) + float(self.spec_object.radius)
         self._model_hash = _model_hash(m, self, SIM_VERSION)
 
     def _held_mask(self) -> np.ndarray:
