@@ -143,8 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_enable_x64", True)  # as the experiments run: float64 obstacle geometry
     kept = []
     if args.update and Path(args.out).exists():
-        old = json.loads(Path(args.out).read_text())
-        kept = [o for o in old.get("objects", []) if o.get("object") not in args.objects]
+        try:
+            old = json.loads(Path(args.out).read_text())
+            prior = old["objects"]
+        except (ValueError, KeyError, TypeError):
+            ap.error(f"argument --update: {args.out} is not a sim_convergence JSON file")
+        kept = [o for o in prior if o.get("object") not in args.objects]
         for o in kept:
             o.setdefault("ran", "an earlier run of this file")
     ran = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
