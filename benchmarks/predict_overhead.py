@@ -16,9 +16,13 @@ of making the same prediction are sampled round-robin, every call blocked on its
 - ``flag_host``: as ``flag_read``, with the flag placed in pinned host memory by the compiled
   program itself (``jax.device_put(flag, jax.memory.Space.Host)`` inside the jit), so reading it
   waits for the program and nothing else (what :func:`dirigid_jax.predict` does where it can);
-- ``validated``: :func:`dirigid_jax.predict` with a JAX-array twist (shape checks + the flag);
+- ``validated``: :func:`dirigid_jax.predict` with a JAX-array twist (shape checks, then the
+  value check: on the CPU NumPy reads the array in place before the call, elsewhere the flag);
 - ``validated_numpy``: :func:`dirigid_jax.predict` with a NumPy twist (checked on the host, then
-  transferred).
+  transferred);
+- ``bare_fresh`` / ``validated_fresh``: ``bare`` and ``validated`` given a new JAX array on every
+  call (drawn from a pool made beforehand), so that nothing a first read of an array caches on it
+  (NumPy's view of a CPU array) is reused.
 
 Medians in microseconds and the ratios to ``bare``.
 """
@@ -80,6 +84,11 @@ def main(argv=None) -> int:
                 raise ValueError("twist")
             return out
 
+        # One fresh twist per call and variant: warm-up (3) + repeats x inner (5) calls each.
+        pools = {
+            k: iter([jnp.asarray(tw_np.copy()) for _ in range(3 + 5 * repeats)])
+            for k in ("bare_fresh", "validated_fresh")
+        }
         fns = {
             "bare_defaults": lambda: bare(params, obj, state, tw),
             "bare": lambda: bare(params, obj, state, tw, None, dt),
@@ -88,6 +97,10 @@ def main(argv=None) -> int:
             "flag_host": flag_host,
             "validated": lambda: dj.predict(params, obj, state, tw),
             "validated_numpy": lambda: dj.predict(params, obj, state, tw_np),
+            "bare_fresh": lambda: bare(params, obj, state, next(pools["bare_fresh"]), None, dt),
+            "validated_fresh": lambda: dj.predict(
+                params, obj, state, next(pools["validated_fresh"])
+            ),
         }
         samples = _timing.round_robin(fns, repeats)
         med = {k: float(np.median(v)) * 1e6 for k, v in samples.items()}

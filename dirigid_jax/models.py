@@ -21,6 +21,7 @@ Conventions (``docs/conventions.md``): twist[g] = [v, omega], v in the world fra
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any, TypeAlias
 
 import jax
@@ -293,8 +294,9 @@ def predict_velocities(
 
 
 def _checked(fn: Any, host_flag: bool) -> Any:
-    """For JAX-array twists: the finiteness check rides along in the same compiled call (no extra
-    dispatch, one scalar back); host (NumPy) twists are checked with NumPy before the call.
+    """For JAX-array twists off the host (a GPU's): the finiteness check rides along in the same
+    compiled call (no extra dispatch, one scalar back). NumPy twists, and JAX twists on the CPU,
+    are checked with NumPy before the call (see :func:`_run_checked`).
 
     With ``host_flag`` the program writes the flag into host memory itself
     (``jax.memory.Space.Host``), so reading it waits for the program and for no separate
@@ -323,9 +325,14 @@ def _host_flag_works(platform: str) -> bool:
         return False
 
 
-def _platform(x: Any) -> str:
-    devices = x.devices() if isinstance(x, jax.Array) else ()
-    return next(iter(devices)).platform if len(devices) == 1 else jax.default_backend()
+def _placement(x: Any) -> tuple[str, bool]:
+    """The platform of a JAX array (the default backend's for an array over several devices)
+    and whether the array lies whole on one CPU device, i.e. in host memory."""
+    devices = x.sharding.device_set if isinstance(x, jax.Array) else ()
+    if len(devices) != 1:
+        return jax.default_backend(), False
+    platform: str = next(iter(devices)).platform  # type: ignore[attr-defined]
+    return platform, platform == "cpu"
 
 
 def _batched(params, obj, state, twists, obstacles, dt):  # type: ignore[no-untyped-def]
@@ -341,10 +348,24 @@ _batch_predict_jit = jax.jit(_batched)
 _batch_predict_checked_jit = {flag: _checked(_batched, flag) for flag in (True, False)}
 
 
+def _all_finite(a: np.ndarray) -> bool:
+    """``np.isfinite(a).all()``; for a handful of values (one twist) through Python floats,
+    which right after a JAX call costs about half of NumPy's two ufunc dispatches (measured)."""
+    if a.size <= _SMALL:
+        return all(map(math.isfinite, a.ravel().tolist()))
+    return bool(np.isfinite(a).all())
+
+
+_SMALL = 64
+
+
 def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any:
     """Call the jitted core, raising ``ValueError`` for a non-finite concrete twist.
 
-    NumPy twists are checked on the host before the call. A concrete JAX twist is checked
+    NumPy twists, and JAX twists that lie whole on a CPU device (so in host memory), are checked
+    on the host before the call: NumPy reads a CPU array in place, which costs less than a second
+    output of the compiled call and its read-back (``benchmarks/predict_overhead.py``:
+    ``validated`` against ``flag_host``). A concrete JAX twist elsewhere (a GPU) is checked
     inside the same compiled call. Inside an outer ``jit``/``vmap`` the check steps aside.
     """
     params, obj, state, *rest = args
@@ -354,7 +375,14 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
         return plain(params, obj, state, t, *rest)
     if isinstance(t, jax.core.Tracer):
         return plain(params, obj, state, t, *rest)
-    host_flag = _host_flag_works(_platform(t))
+    platform, on_host = _placement(t)
+    if on_host:
+        # A CPU array already lies in host memory: NumPy reads it in place (~2-4 us for a twist),
+        # cheaper than a second output of the compiled call and its read-back.
+        if not _all_finite(np.asarray(t)):
+            raise ValueError(f"{name}: expected finite values, found NaN or inf")
+        return plain(params, obj, state, t, *rest)
+    host_flag = _host_flag_works(platform)
     out, ok = checked[host_flag](params, obj, state, t, *rest)
     if isinstance(ok, jax.core.Tracer):
         return out

@@ -57,19 +57,28 @@ def test_directional_jacobian_rejects(rope, over, match):
         dj.directional_rigidity_jacobian(**_args(rope, **over))
 
 
-@pytest.mark.parametrize("host_flag", [True, False])
+@pytest.mark.parametrize("path", ["in_place", "host_flag", "read"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
-def test_non_finite_jax_twist_is_rejected_after_the_compiled_call(
-    rope, bad, host_flag, monkeypatch
-):
-    """A JAX-array twist is checked inside the compiled call and its flag read back on the host
-    (written into host memory by the program, or -- where a platform cannot -- read back as an
-    ordinary array): NaN or inf raises for predict and batch_predict; a finite one gives the
-    NumPy twist's answer; under an outer jit the check steps aside (nothing to read)."""
+def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
+    """A JAX-array twist on the CPU is read in place by NumPy before the call (the default here);
+    off the host (forced below, as on a GPU) it is checked inside the compiled call and its flag
+    read back (written into host memory by the program, or -- where a platform cannot -- read
+    back as an ordinary array). Every path: NaN or inf raises for predict and batch_predict, a
+    finite twist gives the NumPy twist's answer; under an outer jit the check steps aside."""
     from dirigid_jax import models
 
-    assert models._host_flag_works(jax.default_backend())  # the CPU can: the default path
-    if not host_flag:
+    assert models._placement(jnp.zeros(2)) == ("cpu", True)  # the default path here
+    assert models._host_flag_works(jax.default_backend())  # the CPU could write the flag too
+    calls = []
+    if path != "in_place":
+        placement = models._placement
+
+        def off_host(x):  # type: ignore[no-untyped-def]
+            calls.append(x.shape)
+            return placement(x)[0], False
+
+        monkeypatch.setattr(models, "_placement", off_host)
+    if path == "read":
         monkeypatch.setattr(models, "_host_flag_works", lambda platform: False)
     pts, rest, grasp, pos, rot = rope
     obj = dj.DeformableObject.create(rest, grasp)
@@ -88,6 +97,21 @@ def test_non_finite_jax_twist_is_rejected_after_the_compiled_call(
     )
     traced = jax.jit(lambda t: dj.predict(params, obj, state, t))(jnp.asarray(tw_bad))
     assert not np.all(np.isfinite(np.asarray(traced)))
+    assert len(calls) == (0 if path == "in_place" else 3)  # the forced path was taken
+
+
+def test_in_place_check_of_many_values():
+    """Past a handful of values the in-place check is NumPy's; both forms agree."""
+    from dirigid_jax import models
+
+    for n in (1, models._SMALL, models._SMALL + 1, 1000):
+        a = np.ones(n)
+        assert models._all_finite(a)
+        for bad in (np.nan, np.inf, -np.inf):
+            b = a.copy()
+            b[-1] = bad
+            assert not models._all_finite(b)
+            assert not models._all_finite(b.reshape(-1, 1))
 
 
 def test_diminishing_and_others_reject(rope):
