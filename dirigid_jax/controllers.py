@@ -48,10 +48,10 @@ from dirigid_jax.models import (
     DirectionalRigidity,
     ObjectState,
     check_state,
+    component_predict,
     diminishing_jacobian_of,
-    predict_velocities,
 )
-from dirigid_jax.obstacles import as_primitives, distance_and_normal
+from dirigid_jax.obstacles import as_primitives, component_point_terms, distance_and_normal
 from dirigid_jax.optimize import OptimizerSettings, projected_gradient
 from dirigid_jax.options import Backend, resolve
 from dirigid_jax.projection import FEASIBILITY_TOL, LOOP_PROJECTOR, project_in_jit
@@ -125,10 +125,32 @@ def controller_objective(
 def _objective2(
     spec: NewControllerSpec, state: ObjectState, desired: Array, weights: Array, x: Array
 ) -> Array:
-    pdot = predict_velocities(
-        spec.params, spec.obj, state, x.reshape(-1, 6), spec.obstacles, spec.settings.dt
+    return _objective2_t(spec, state, state.points.T, desired.T, weights, x)
+
+
+def _objective2_t(
+    spec: NewControllerSpec,
+    state: ObjectState,
+    points_t: Array,
+    desired_t: Array,
+    weights: Array,
+    x: Array,
+    point_terms: tuple[Array, Array] | None = None,
+) -> Array:
+    """e(x)^2 on component-major (3, P) arrays: the transposes of the points and the desired
+    velocities, and the points' obstacle terms of Eq. 9, made once per call by
+    :func:`new_control`, outside its loops."""
+    pdot_t = component_predict(
+        spec.params,
+        spec.obj,
+        state,
+        x.reshape(-1, 6),
+        spec.obstacles,
+        spec.settings.dt,
+        points_t,
+        point_terms,
     )
-    return jnp.sum(weights * jnp.sum((pdot - desired) ** 2, axis=1))
+    return jnp.sum(weights * jnp.sum((pdot_t - desired_t) ** 2, axis=0))
 
 
 @jax.custom_jvp
@@ -189,8 +211,11 @@ def new_control(
         spec.gripper_obstacles,
     )
 
+    points_t, desired_t = state.points.T, desired.T
+    terms = component_point_terms(points_t, spec.obstacles) if spec.obstacles else None
+
     def f2(x: Array) -> Array:
-        return _objective2(spec, state, desired, weights, x)
+        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms)
 
     def project(x: Array) -> tuple[Array, Array]:
         res = project_in_jit(x, c, spec.backend, LOOP_PROJECTOR)

@@ -33,7 +33,11 @@ from dirigid_jax import _checks
 from dirigid_jax._math import cast_floats, safe_norm
 from dirigid_jax._pytree import is_host_value, pytree_dataclass
 from dirigid_jax.geometry import HELD_DISTANCE, GraspGeometry, grasp_geometry
-from dirigid_jax.obstacles import as_primitives, project_velocities
+from dirigid_jax.obstacles import (
+    as_primitives,
+    project_component_velocities,
+    project_velocities,
+)
 from dirigid_jax.options import Layout, resolve
 
 __all__ = [
@@ -45,6 +49,8 @@ __all__ = [
     "ObjectState",
     "batch_predict",
     "check_state",
+    "component_predict",
+    "component_velocities",
     "diminishing_jacobian_of",
     "diminishing_rigidity_jacobian",
     "directional_rigidity_jacobian",
@@ -192,28 +198,54 @@ def directional_terms(
     return _weights(params, geometry.rho, safe_norm(d), safe_norm(v)[None, :], dv)
 
 
-def _rotational_velocity(state: ObjectState, twist: Float[Array, "G 6"]) -> Float[Array, "P G 3"]:
-    """(R_g omega_g) x (p_i - x_g): the rigid rotational velocity each gripper imparts."""
-    omega_world = jnp.einsum("gij,gj->gi", state.gripper_rot, twist[:, 3:])
-    r = state.points[:, None, :] - state.gripper_pos[None, :, :]
-    return jnp.cross(jnp.broadcast_to(omega_world[None], r.shape), r)
+def component_velocities(
+    params: Model,
+    obj: DeformableObject,
+    state: ObjectState,
+    twist: Float[Array, "G 6"],
+    points_t: Float[Array, "3 P"],
+) -> Float[Array, "3 P"]:
+    """The model's point velocities, component-major: ``(3, P)``, the transpose of
+    :func:`point_velocities` (pure, no validation, no dtype casts: the caller's job).
+
+    The same formulas (Eq. 5-8 and the benchmark's) on (G, P) and (3, G, P) arrays, so that
+    the point axis is innermost and contiguous: XLA's CPU code then runs every term as one
+    vector loop over the points, where the (P, G, 3) layout's innermost axis of 3 (or 2) does
+    not vectorise. At P = 1 500 on the CPU one objective evaluation of the controller takes about
+    half the time, its value and gradient about 0.55x (``benchmarks/controller_time.py``).
+    ``points_t`` is ``state.points.T``, passed so that a caller evaluating many twists at one
+    state transposes once.
+    """
+    geo = obj.geometry
+    v = twist[:, :3]
+    v_t = v.T[:, :, None]  # (3, G, 1)
+    omega = jnp.einsum("gij,gj->ig", state.gripper_rot, twist[:, 3:])[:, :, None]  # (3, G, 1)
+    r = points_t[:, None, :] - state.gripper_pos.T[:, :, None]  # (3, G, P): p_i - x_g
+    rot = jnp.stack(
+        [
+            omega[1] * r[2] - omega[2] * r[1],
+            omega[2] * r[0] - omega[0] * r[2],
+            omega[0] * r[1] - omega[1] * r[0],
+        ]
+    )  # (R_g omega_g) x (p_i - x_g)
+    rho = geo.rho.T  # (G, P)
+    if isinstance(params, DirectionalRigidity):
+        d = points_t[:, geo.closest.T] - points_t[:, None, :]  # (3, G, P): p_c(i,g) - p_i
+        dv = jnp.sum(d * v_t, axis=0)
+        alpha, beta, w_r = _weights(params, rho, safe_norm(d, axis=0), safe_norm(v)[:, None], dv)
+        theta = geo.theta.T
+        return jnp.sum((theta * alpha * beta)[None] * v_t + (theta * w_r)[None] * rot, axis=1)
+    wt = jnp.exp(-params.k_trans * rho)
+    wr = jnp.exp(-params.k_rot * rho)
+    return jnp.sum(wt[None] * v_t + wr[None] * rot, axis=1)
 
 
 def _fused_velocities(
     params: Model, obj: DeformableObject, state: ObjectState, twist: Array
 ) -> Array:
-    """All grippers at once on (P, G) arrays: fewest kernels, lowest latency for one twist."""
-    v = twist[:, :3]
-    rot = _rotational_velocity(state, twist)
-    rho = obj.geometry.rho
-    if isinstance(params, DirectionalRigidity):
-        alpha, beta, w_r = directional_terms(params, obj.geometry, state.points, twist)
-        theta = obj.geometry.theta
-        trans = (theta * alpha * beta)[..., None] * v[None, :, :]
-        return jnp.sum(trans + (theta * w_r)[..., None] * rot, axis=1)
-    wt = jnp.exp(-params.k_trans * rho)
-    wr = jnp.exp(-params.k_rot * rho)
-    return jnp.sum(wt[..., None] * v[None, :, :] + wr[..., None] * rot, axis=1)
+    """All grippers at once (:func:`component_velocities`, transposed): lowest latency for one
+    twist."""
+    return component_velocities(params, obj, state, twist, state.points.T).T
 
 
 def _per_gripper_velocities(
@@ -291,6 +323,34 @@ def predict_velocities(
         prims, step = cast_floats((prims, dt), pdot.dtype)
         pdot = project_velocities(state.points.astype(pdot.dtype), pdot, prims, step)
     return pdot
+
+
+def component_predict(
+    params: Model,
+    obj: DeformableObject,
+    state: ObjectState,
+    twist: Float[Array, "G 6"],
+    obstacles: Any,
+    dt: Any,
+    points_t: Float[Array, "3 P"],
+    point_terms: tuple[Any, Any] | None = None,
+) -> Float[Array, "3 P"]:
+    """:func:`predict_velocities` component-major: ``(3, P)``, its transpose (pure, no
+    validation). ``points_t`` is ``state.points.T`` and ``point_terms`` (optional) the points'
+    :func:`~dirigid_jax.obstacles.component_point_terms` for ``obstacles``: a caller that
+    evaluates many twists at one state (the controllers' line searches) makes them once,
+    outside its loop."""
+    _check_model(params)
+    params, geometry, state, twist, _ = _working(params, obj, state, twist, None)
+    obj = DeformableObject(rest_distances=obj.rest_distances, grasp=obj.grasp, geometry=geometry)
+    dtype = state.points.dtype
+    points_t = points_t.astype(dtype)
+    pdot_t = component_velocities(params, obj, state, twist, points_t)
+    prims = as_primitives(obstacles)
+    if prims:
+        prims, step = cast_floats((prims, dt), dtype)
+        pdot_t = project_component_velocities(points_t, pdot_t, prims, step, point_terms)
+    return pdot_t
 
 
 def _checked(fn: Any, host_flag: bool) -> Any:

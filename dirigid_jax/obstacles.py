@@ -43,9 +43,11 @@ __all__ = [
     "Sphere",
     "Union",
     "as_primitives",
+    "component_point_terms",
     "distance_and_normal",
     "from_description",
     "point_terms",
+    "project_component_velocities",
     "project_given",
     "project_onto_obstacles",
     "project_velocities",
@@ -530,6 +532,34 @@ def project_velocities(
     if not prims:
         return pdot
     return jax.vmap(_project_one, in_axes=(None, 0, 0, None))(prims, points, pdot, dt)
+
+
+def component_point_terms(
+    points_t: Float[Array, "3 P"], obstacles: Any
+) -> tuple[Bool[Array, " P"], Float[Array, "3 P"]]:
+    """:func:`point_terms` of every point, component-major: whether each is on or inside the
+    union and the union's outward normal there, (P,) and (3, P). They depend on the points
+    only, so a caller evaluating many velocities at one state computes them once."""
+    prims = as_primitives(obstacles)
+    return jax.vmap(point_terms, in_axes=(None, 1), out_axes=(0, 1))(prims, points_t)
+
+
+def project_component_velocities(
+    points_t: Float[Array, "3 P"],
+    pdot_t: Float[Array, "3 P"],
+    obstacles: Any,
+    dt: Any,
+    terms: tuple[Any, Any] | None = None,
+) -> Float[Array, "3 P"]:
+    """:func:`project_velocities` on component-major (3, P) arrays (their transposes), the
+    layout of :func:`dirigid_jax.models.component_velocities` (no validation). ``terms``: the
+    points' :func:`component_point_terms`, when already computed."""
+    prims = as_primitives(obstacles)
+    if not prims:
+        return pdot_t
+    inside, n_in = component_point_terms(points_t, prims) if terms is None else terms
+    one = jax.vmap(project_given, in_axes=(None, 1, 1, None, 0, 1), out_axes=1)
+    return one(prims, points_t, pdot_t, dt, inside, n_in)
 
 
 _project_jit = jax.jit(project_velocities)

@@ -100,6 +100,43 @@ def test_batch_predict_matches_single():
         np.testing.assert_allclose(batch[n], single, atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize("case", [4, 10])  # a two-gripper rope and a cloth
+def test_component_major_layout_is_the_transpose(case):
+    """component_predict (the controllers' (3, P) layout, the obstacle terms made once or inside)
+    equals predict_velocities transposed, for both models, with obstacles; its twist gradient
+    matches finite differences."""
+    from dirigid_jax.models import component_predict
+
+    pts, rest, grasp, pos, rot, twist = CASES[case]
+    obj = dj.DeformableObject.create(rest, grasp)
+    state = dj.ObjectState.create(pts, pos, rot)
+    pts_t = jnp.asarray(pts).T
+    # A plane the rope or cloth straddles (inside, entering and clear points) and a sphere.
+    obs = ob.as_primitives(
+        ob.union(ob.Plane([0, 0, float(np.median(pts[:, 2]))], [0, 0, 1]), ob.Sphere(pts[3], 0.03))
+    )
+    terms = ob.component_point_terms(pts_t, obs)
+    for k in range(len(pts)):
+        inside, normal = ob.point_terms(obs, jnp.asarray(pts[k]))
+        assert bool(terms[0][k]) == bool(inside)
+        np.testing.assert_array_equal(np.asarray(terms[1][:, k]), np.asarray(normal))
+    acted = []  # whether the obstacles changed any velocity (the case tests the projection)
+    for params in (dj.DirectionalRigidity(4.0, 10.0, 20.0), dj.DiminishingRigidity(10.0, 14.0)):
+        for obstacles in ((), obs):
+            rows = np.asarray(dj.predict_velocities(params, obj, state, twist, obstacles, 0.05))
+            cols = np.asarray(component_predict(params, obj, state, twist, obstacles, 0.05, pts_t))
+            np.testing.assert_allclose(cols.T, rows, atol=1e-13, rtol=0)
+        given_terms = component_predict(params, obj, state, twist, obs, 0.05, pts_t, terms)
+        np.testing.assert_array_equal(np.asarray(given_terms), cols)
+        acted.append(np.any(np.asarray(dj.predict_velocities(params, obj, state, twist)) != cols.T))
+
+        def f(t, params=params):  # type: ignore[no-untyped-def]
+            return component_predict(params, obj, state, t, obs, 0.05, pts_t, terms)
+
+        check_grads(jax.jit(f), (jnp.asarray(twist),), order=1, modes=("fwd", "rev"), eps=1e-6)
+    assert any(acted)
+
+
 def test_stretch_ratio_matches_reference_and_chunks():
     rng = np.random.default_rng(2)
     pts, rest, *_ = cloth_case(rng)
