@@ -149,16 +149,20 @@ def pg_init(
     inside = feasible(x_init)
     solved = jnp.asarray(Status.SOLVED, jnp.int32)
     x0, st0 = jax.lax.cond(inside, lambda x: (x, solved), project, x_init)
-    f0 = _e(f2, x0)
     evals = 1
     if zero_start:
         zero = jnp.zeros_like(x_init)
         e_zero = _e(f2, zero)
+        # The common start at 0 (a zero warm start, feasible): e(x0) is e(0), not evaluated again.
+        at_zero = jnp.all(x0 == 0)
+        f0 = jax.lax.cond(at_zero, lambda x: e_zero, lambda x: _e(f2, x), x0)
         use_zero = feasible(zero) & (e_zero <= f0)
         x0 = jnp.where(use_zero, zero, x0)
         f0 = jnp.where(use_zero, e_zero, f0)
         st0 = jnp.where(use_zero, solved, st0)
-        evals = 2
+        evals = jnp.where(at_zero, 1, 2)
+    else:
+        f0 = _e(f2, x0)
     return PGState(
         x=x0.astype(dtype),
         f=f0,
