@@ -50,6 +50,7 @@ from dirigid_jax.models import (
     check_state,
     component_predict,
     diminishing_jacobian_of,
+    reach_bound,
 )
 from dirigid_jax.obstacles import as_primitives, component_point_terms, distance_and_normal
 from dirigid_jax.optimize import OptimizerSettings, projected_gradient
@@ -135,7 +136,8 @@ def _objective2_t(
     desired_t: Array,
     weights: Array,
     x: Array,
-    point_terms: tuple[Array, Array] | None = None,
+    point_terms: tuple[Array, ...] | None = None,
+    may_touch: Array | None = None,
 ) -> Array:
     """e(x)^2 on component-major (3, P) arrays: the transposes of the points and the desired
     velocities, and the points' obstacle terms of Eq. 9, made once per call by
@@ -149,6 +151,7 @@ def _objective2_t(
         spec.settings.dt,
         points_t,
         point_terms,
+        may_touch,
     )
     return jnp.sum(weights * jnp.sum((pdot_t - desired_t) ** 2, axis=0))
 
@@ -212,10 +215,18 @@ def new_control(
     )
 
     points_t, desired_t = state.points.T, desired.T
-    terms = component_point_terms(points_t, spec.obstacles) if spec.obstacles else None
+    terms = may_touch = None
+    if spec.obstacles:
+        terms = component_point_terms(points_t, spec.obstacles)
+        # Every twist the search evaluates lies in C (up to the feasibility tolerance and a
+        # central difference's step), so no gripper 6-vector is faster than the ball's radius:
+        # where no point can then reach an obstacle within dt, Eq. 9 is skipped (exactly).
+        speed = c.radius * (1.0 + 1e-3) + 2.0 * spec.optimizer.fd_step + FEASIBILITY_TOL
+        reach = reach_bound(spec.params, spec.obj, state, speed) * spec.settings.dt
+        may_touch = jnp.any(terms[2] <= reach * (1.0 + 1e-3) + 1e-9)
 
     def f2(x: Array) -> Array:
-        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms)
+        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms, may_touch)
 
     def project(x: Array) -> tuple[Array, Array]:
         res = project_in_jit(x, c, spec.backend, LOOP_PROJECTOR)

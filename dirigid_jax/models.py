@@ -58,6 +58,7 @@ __all__ = [
     "point_velocities",
     "predict",
     "predict_velocities",
+    "reach_bound",
 ]
 
 # The direction cosine is taken as 1 when |d| or |v| is at most this (metres, m/s).
@@ -333,13 +334,16 @@ def component_predict(
     obstacles: Any,
     dt: Any,
     points_t: Float[Array, "3 P"],
-    point_terms: tuple[Any, Any] | None = None,
+    point_terms: tuple[Any, ...] | None = None,
+    may_touch: Bool[Array, ""] | None = None,
 ) -> Float[Array, "3 P"]:
     """:func:`predict_velocities` component-major: ``(3, P)``, its transpose (pure, no
     validation). ``points_t`` is ``state.points.T`` and ``point_terms`` (optional) the points'
     :func:`~dirigid_jax.obstacles.component_point_terms` for ``obstacles``: a caller that
     evaluates many twists at one state (the controllers' line searches) makes them once,
-    outside its loop."""
+    outside its loop. ``may_touch`` (optional, a boolean array): False is the caller's promise
+    that Eq. 9 changes no velocity for this twist (no point can reach an obstacle within
+    ``dt``; see :func:`reach_bound`), and the projection is skipped at run time."""
     _check_model(params)
     params, geometry, state, twist, _ = _working(params, obj, state, twist, None)
     obj = DeformableObject(rest_distances=obj.rest_distances, grasp=obj.grasp, geometry=geometry)
@@ -349,8 +353,32 @@ def component_predict(
     prims = as_primitives(obstacles)
     if prims:
         prims, step = cast_floats((prims, dt), dtype)
-        pdot_t = project_component_velocities(points_t, pdot_t, prims, step, point_terms)
+
+        def project(v: Array) -> Array:
+            return project_component_velocities(points_t, v, prims, step, point_terms)
+
+        if may_touch is None:
+            pdot_t = project(pdot_t)
+        else:
+            pdot_t = jax.lax.cond(may_touch, project, lambda v: v, pdot_t)
     return pdot_t
+
+
+def reach_bound(
+    params: Model, obj: DeformableObject, state: ObjectState, speed: Any
+) -> Float[Array, " P"]:
+    """An upper bound of every point's model speed |pdot_i| (m/s) over all twists whose every
+    gripper 6-vector has norm at most ``speed`` (pure).
+
+    Each gripper adds ``theta (alpha beta v + w_r omega x r)`` (the new model) or
+    ``w_t v + w_r omega x r`` (the benchmark), with alpha, beta and the decays in [0, 1], so
+    ``|pdot_i| <= speed * sum_g c_ig (1 + |p_i - x_g|)`` with ``c = theta`` or 1: a point
+    farther than ``dt`` times this from every obstacle cannot enter one in a step, and Eq. 9
+    leaves it unchanged."""
+    dtype = state.points.dtype
+    lever = safe_norm(state.points[:, None, :] - state.gripper_pos[None, :, :]).astype(dtype)
+    c = obj.geometry.theta.astype(dtype) if isinstance(params, DirectionalRigidity) else 1.0
+    return jnp.asarray(speed, dtype) * jnp.sum(c * (1.0 + lever), axis=1)
 
 
 def _checked(fn: Any, host_flag: bool) -> Any:

@@ -488,11 +488,17 @@ def point_terms(prims: tuple[Primitive, ...], p: Vec3) -> tuple[Bool[Array, ""],
     """The velocity-independent half of Eq. 9 for one point: whether it is on or inside the
     union (its SDF, the minimum over primitives, is <= 0) and the union's outward normal there.
     Batched scoring computes it once per control step instead of once per candidate."""
+    inside, n_in, _ = _point_terms_sdf(prims, p)
+    return inside, n_in
+
+
+def _point_terms_sdf(prims: tuple[Primitive, ...], p: Vec3) -> tuple[Any, Vec3, Scalar]:
     runs = _runs(prims)
     sdfs = _each(runs, lambda q: q.sdf(p))
     k_in = jnp.argmin(sdfs)
     n_in = _pick(_each(runs, lambda q: q.outward_normal(p)), k_in)
-    return _pick(sdfs, k_in) <= 0.0, n_in
+    sdf = _pick(sdfs, k_in)
+    return sdf <= 0.0, n_in, sdf
 
 
 def project_given(
@@ -536,12 +542,13 @@ def project_velocities(
 
 def component_point_terms(
     points_t: Float[Array, "3 P"], obstacles: Any
-) -> tuple[Bool[Array, " P"], Float[Array, "3 P"]]:
-    """:func:`point_terms` of every point, component-major: whether each is on or inside the
-    union and the union's outward normal there, (P,) and (3, P). They depend on the points
-    only, so a caller evaluating many velocities at one state computes them once."""
+) -> tuple[Bool[Array, " P"], Float[Array, "3 P"], Float[Array, " P"]]:
+    """:func:`point_terms` of every point, component-major, and the union's signed distance:
+    whether each point is on or inside the union, the outward normal there and the SDF, (P,),
+    (3, P) and (P,). They depend on the points only, so a caller evaluating many velocities at
+    one state computes them once."""
     prims = as_primitives(obstacles)
-    return jax.vmap(point_terms, in_axes=(None, 1), out_axes=(0, 1))(prims, points_t)
+    return jax.vmap(_point_terms_sdf, in_axes=(None, 1), out_axes=(0, 1, 0))(prims, points_t)
 
 
 def project_component_velocities(
@@ -549,7 +556,7 @@ def project_component_velocities(
     pdot_t: Float[Array, "3 P"],
     obstacles: Any,
     dt: Any,
-    terms: tuple[Any, Any] | None = None,
+    terms: tuple[Any, ...] | None = None,
 ) -> Float[Array, "3 P"]:
     """:func:`project_velocities` on component-major (3, P) arrays (their transposes), the
     layout of :func:`dirigid_jax.models.component_velocities` (no validation). ``terms``: the
@@ -557,7 +564,7 @@ def project_component_velocities(
     prims = as_primitives(obstacles)
     if not prims:
         return pdot_t
-    inside, n_in = component_point_terms(points_t, prims) if terms is None else terms
+    inside, n_in = (component_point_terms(points_t, prims) if terms is None else terms)[:2]
     one = jax.vmap(project_given, in_axes=(None, 1, 1, None, 0, 1), out_axes=1)
     return one(prims, points_t, pdot_t, dt, inside, n_in)
 

@@ -149,7 +149,7 @@ def pg_init(
     inside = feasible(x_init)
     solved = jnp.asarray(Status.SOLVED, jnp.int32)
     x0, st0 = jax.lax.cond(inside, lambda x: (x, solved), project, x_init)
-    evals = 1
+    evals: Any = 1
     if zero_start:
         zero = jnp.zeros_like(x_init)
         e_zero = _e(f2, zero)

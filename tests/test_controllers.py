@@ -87,6 +87,35 @@ def test_commands_lie_in_feasible_set(seed, stretch, lift):
             assert float(info.objective_end) <= float(info.objective_start) + 1e-15
 
 
+def test_eq9_is_skipped_exactly_where_no_point_can_reach_an_obstacle():
+    """Far from every obstacle (the gate closed) the controller equals the one whose model sees
+    no obstacles, to the bit; with the rope lowered onto the plane (the gate open) the
+    projection acts and the command differs."""
+    from dirigid_jax.models import reach_bound
+
+    rng = np.random.default_rng(5)
+    blind = CONTROLLERS["jax"].replace(obstacles=(), gripper_obstacles=OBSTACLES)
+    for drop, gate_open in ((0.0, False), (0.03 - 1e-4, True)):
+        state = _state(rng, 1.0, 0.01)
+        pts = np.asarray(state.points) - np.array([0.0, 0.0, drop])
+        pos = np.asarray(state.gripper_pos) + np.array([0.0, 0.0, 0.05])  # grippers clear
+        state = dj.ObjectState.create(pts, pos, np.asarray(state.gripper_rot))
+        sdf = np.array([float(ob.distance_and_normal(OBSTACLES, jnp.asarray(p))[0]) for p in pts])
+        reach = SETTINGS.dt * np.asarray(
+            reach_bound(dj.DirectionalRigidity(), OBJ, state, SETTINGS.radius)
+        )
+        assert bool(np.any(sdf <= reach)) == gate_open
+        desired = _desired(rng)
+        desired[:, 2] -= 0.3  # push the points down, into the plane
+        q, info = CONTROLLERS["jax"](state, desired)
+        q0, info0 = blind(state, desired)
+        if gate_open:
+            assert np.any(np.asarray(q) != np.asarray(q0))
+        else:
+            np.testing.assert_array_equal(np.asarray(q), np.asarray(q0))
+            assert float(info.objective_end) == float(info0.objective_end)
+
+
 def _random_set(rng, n_grippers=2, cones=True, offset=0.05, bound=dj.VelocityBound.PER_GRIPPER):
     n = 6 * n_grippers
     normals = rng.standard_normal((n_grippers, 3))

@@ -137,6 +137,40 @@ def test_component_major_layout_is_the_transpose(case):
     assert any(acted)
 
 
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["rope1", "rope2", "cloth"]),
+    slack=st.floats(0.0, 0.6),
+    share=st.floats(0.0, 1.0),
+)
+def test_reach_bound_bounds_every_point_speed(seed, kind, slack, share):
+    """models.reach_bound (what lets the controller skip Eq. 9 far from obstacles) is at least
+    every point's speed, both models, for twists on the speed ball's surface split between v and
+    omega in any proportion (the extremes included)."""
+    from dirigid_jax.models import reach_bound
+
+    rng = np.random.default_rng(seed)
+    if kind == "cloth":
+        pts, rest, grasp, pos, rot = cloth_case(rng, slack=slack)
+    else:
+        pts, rest, grasp, pos, rot = rope_case(rng, 9, 1 if kind == "rope1" else 2, slack)
+    obj = dj.DeformableObject.create(rest, grasp)
+    state = dj.ObjectState.create(pts, pos, rot)
+    g = grasp.shape[0]
+    speed = 0.2
+    for params in (dj.DirectionalRigidity(4.0, 10.0, 20.0), dj.DiminishingRigidity(10.0, 14.0)):
+        bound = np.asarray(reach_bound(params, obj, state, speed))
+        for _ in range(8):
+            v = rng.standard_normal((g, 3))
+            w = rng.standard_normal((g, 3))
+            v *= np.sqrt(1.0 - share) / np.linalg.norm(v, axis=1, keepdims=True)
+            w *= np.sqrt(share) / np.linalg.norm(w, axis=1, keepdims=True)
+            twist = speed * np.concatenate([v, w], axis=1)  # |twist_g| = speed
+            got = np.linalg.norm(np.asarray(dj.predict(params, obj, state, twist)), axis=1)
+            assert np.all(got <= bound * (1 + 1e-12))
+
+
 def test_stretch_ratio_matches_reference_and_chunks():
     rng = np.random.default_rng(2)
     pts, rest, *_ = cloth_case(rng)
