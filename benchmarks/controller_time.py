@@ -9,10 +9,13 @@ beyond gamma_s), a table plane as obstacle, and a Dijkstra-like desired motion (
 pulled toward a goal offset). Medians over repeated calls, blocked on the output.
 
 For the new controller (JAX backend) each row also carries ``profile``: where one call's time
-goes. Each part is timed inside one compiled loop of many calls (no dispatch in it) and
+goes. Each part is timed inside one compiled loop of many calls (no dispatch in it; the spec and
+the state are the loop's arguments, as they are the call's) and
 multiplied by the counts the call reports: building the feasible set (the O(P^2) stretch ratio
-of Eq. 11, the avoidance vectors, the collision rows), objective evaluations, gradient
-evaluations (value and gradient), projections (Dykstra); ``dispatch_and_checks_ms`` is the
+of Eq. 11, the avoidance vectors, the collision rows), objective evaluations and gradient
+evaluations (value and gradient) of the search's own objective (``loop_objective2``: the
+state's terms made once per call, outside the loop, as the call makes them), projections
+(Dykstra); ``dispatch_and_checks_ms`` is the
 validated call minus the bare jitted function, ``rest_ms`` what the parts leave unexplained
 (line-search bookkeeping, the loop itself).
 """
@@ -32,7 +35,7 @@ import _timing
 import dirigid_jax as dj
 from dirigid_jax import controllers as ctl
 from dirigid_jax import obstacles as ob
-from dirigid_jax.constraints import ConstraintSettings, build_constraints
+from dirigid_jax.constraints import ConstraintSettings, build_constraints, build_constraints_core
 from dirigid_jax.projection import project_dykstra
 
 PAPER_TABLE_I_S = {
@@ -86,16 +89,25 @@ def desired_for(state, goal_offset=(0.0, 0.3, -0.1)):
 _BARE = jax.jit(ctl.new_control)  # the pure controller, without the wrapper's checks
 
 
-def _in_loop_seconds(fn, x, n: int = 40) -> float:
-    """Seconds per call of ``fn(x)`` inside one jitted loop of ``n`` calls (the input nudged
-    each time, so that nothing is hoisted out of the loop)."""
+def _in_loop_seconds(make, x, *args, n: int = 40) -> float:
+    """Seconds per call of ``make(*args)(x)`` inside one jitted loop of ``n`` calls. ``args``
+    (spec, state, ...) are arguments of the compiled loop, as they are of the controller's call,
+    not constants baked into it (XLA would fold what depends on them alone: 20-30 % faster
+    objective evaluations than the call sees, measured); ``make(*args)`` runs once, before the
+    loop, as the call's own preparation does; the input ``x`` is nudged each time, so that
+    nothing that depends on it is hoisted out of the loop."""
 
-    def body(i, acc):
-        out = fn(jax.tree_util.tree_map(lambda a: a + 1e-12 * i, x))
-        return acc + sum(jax.numpy.sum(o) for o in jax.tree_util.tree_leaves(out))
+    def run(x, *args):
+        fn = make(*args)
 
-    loop = jax.jit(lambda: jax.lax.fori_loop(0, n, body, 0.0))
-    return _timing.median_seconds(loop, 7) / n
+        def body(i, acc):
+            out = fn(jax.tree_util.tree_map(lambda a: a + 1e-12 * i, x))
+            return acc + sum(jax.numpy.sum(o) for o in jax.tree_util.tree_leaves(out))
+
+        return jax.lax.fori_loop(0, n, body, 0.0)
+
+    loop = jax.jit(run)
+    return _timing.median_seconds(lambda: loop(x, *args), 7) / n
 
 
 def profile(c, state, desired, q, info) -> dict:
@@ -105,11 +117,19 @@ def profile(c, state, desired, q, info) -> dict:
     w = jax.numpy.ones(state.points.shape[0], state.points.dtype)
     x0 = jax.numpy.asarray(0.05 * np.random.default_rng(2).standard_normal(12))
 
-    def objective(x):  # e(qdot), what each line-search trial evaluates
-        return dj.controller_objective(spec, state, desired, w, x)
+    d_j = jax.numpy.asarray(desired)
 
-    def build(pts):
-        return build_constraints(
+    # e(qdot) as each line-search trial evaluates it: the state's terms made once, before the
+    # timed loop, as new_control makes them once per call (ctl.loop_objective2).
+    def objective_of(spec, state, d, w):
+        f2 = ctl.loop_objective2(spec, state, d, w, spec.settings.radius)
+        return lambda x: jax.numpy.sqrt(f2(x))
+
+    def value_and_gradient_of(spec, state, d, w):
+        return jax.value_and_grad(objective_of(spec, state, d, w))
+
+    def build_of(spec, state):
+        return lambda pts: build_constraints_core(
             spec.settings,
             pts,
             state.gripper_pos,
@@ -118,24 +138,34 @@ def profile(c, state, desired, q, info) -> dict:
             spec.gripper_obstacles,
         )
 
-    cs = build(state.points)
+    cs = build_constraints(
+        spec.settings,
+        state.points,
+        state.gripper_pos,
+        spec.obj.rest_distances,
+        spec.pairs,
+        spec.gripper_obstacles,
+    )
     # A projection as the loop meets it: the command plus a gradient-sized step off it.
     step = 0.5 * float(cs.radius) * np.random.default_rng(3).standard_normal(12)
     x_proj = jax.numpy.asarray(np.asarray(q).reshape(-1) + step)
+    evaluation_args = (spec, state, d_j, w)
     parts = {
-        "build_constraints": (_in_loop_seconds(build, state.points), 1),
-        "objective": (_in_loop_seconds(objective, x0), int(info.model_evals)),
+        "build_constraints": (_in_loop_seconds(build_of, state.points, spec, state), 1),
+        "objective": (
+            _in_loop_seconds(objective_of, x0, *evaluation_args),
+            int(info.model_evals),
+        ),
         "value_and_gradient": (
-            _in_loop_seconds(jax.value_and_grad(objective), x0),
+            _in_loop_seconds(value_and_gradient_of, x0, *evaluation_args),
             int(info.gradient_evals),
         ),
         "projection": (
-            _in_loop_seconds(lambda x: project_dykstra(x, cs).x, x_proj),
+            _in_loop_seconds(lambda cs: lambda x: project_dykstra(x, cs).x, x_proj, cs),
             int(info.projections),
         ),
     }
     w_j = jax.numpy.asarray(w)
-    d_j = jax.numpy.asarray(desired)
     z = jax.numpy.zeros(12)
     calls, bares = _timing.paired_samples(
         lambda: c(state, desired)[0],

@@ -23,6 +23,7 @@ twists (G, 6), ``[v (m/s, world), omega (rad/s, gripper frame)]``.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -156,6 +157,35 @@ def _objective2_t(
     return jnp.sum(weights * jnp.sum((pdot_t - desired_t) ** 2, axis=0))
 
 
+def loop_objective2(
+    spec: NewControllerSpec,
+    state: ObjectState,
+    desired: Float[Array, "P 3"],
+    weights: Float[Array, " P"],
+    radius: Any,
+) -> Callable[[Array], Array]:
+    """``x -> e(x)^2`` as :func:`new_control`'s search evaluates it (inputs already cast to the
+    points' dtype): what depends on the state only is made here, once, outside the loops -- the
+    transposes of the points and the desired velocities, the points' Eq. 9 terms, and whether
+    any point can reach an obstacle within ``dt`` under a twist of the velocity ball of
+    ``radius`` (where none can, Eq. 9 is skipped, exactly). The same values as
+    :func:`controller_objective` squared, for every ``x`` in that ball."""
+    points_t, desired_t = state.points.T, desired.T
+    terms = may_touch = None
+    if spec.obstacles:
+        terms = component_point_terms(points_t, spec.obstacles)
+        # Every twist the search evaluates lies in C (up to the feasibility tolerance and a
+        # central difference's step), so no gripper 6-vector is faster than the ball's radius.
+        speed = radius * (1.0 + 1e-3) + 2.0 * spec.optimizer.fd_step + FEASIBILITY_TOL
+        reach = reach_bound(spec.params, spec.obj, state, speed) * spec.settings.dt
+        may_touch = jnp.any(terms[2] <= reach * (1.0 + 1e-3) + 1e-9)
+
+    def f2(x: Array) -> Array:
+        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms, may_touch)
+
+    return f2
+
+
 @jax.custom_jvp
 def _not_differentiable(x: Any) -> Any:
     return x
@@ -214,19 +244,7 @@ def new_control(
         spec.gripper_obstacles,
     )
 
-    points_t, desired_t = state.points.T, desired.T
-    terms = may_touch = None
-    if spec.obstacles:
-        terms = component_point_terms(points_t, spec.obstacles)
-        # Every twist the search evaluates lies in C (up to the feasibility tolerance and a
-        # central difference's step), so no gripper 6-vector is faster than the ball's radius:
-        # where no point can then reach an obstacle within dt, Eq. 9 is skipped (exactly).
-        speed = c.radius * (1.0 + 1e-3) + 2.0 * spec.optimizer.fd_step + FEASIBILITY_TOL
-        reach = reach_bound(spec.params, spec.obj, state, speed) * spec.settings.dt
-        may_touch = jnp.any(terms[2] <= reach * (1.0 + 1e-3) + 1e-9)
-
-    def f2(x: Array) -> Array:
-        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms, may_touch)
+    f2 = loop_objective2(spec, state, desired, weights, c.radius)
 
     def project(x: Array) -> tuple[Array, Array]:
         res = project_in_jit(x, c, spec.backend, LOOP_PROJECTOR)

@@ -107,6 +107,16 @@ def test_eq9_is_skipped_exactly_where_no_point_can_reach_an_obstacle():
         assert bool(np.any(sdf <= reach)) == gate_open
         desired = _desired(rng)
         desired[:, 2] -= 0.3  # push the points down, into the plane
+        # The search's objective (state terms made once, the gate) is the public one, squared,
+        # on the velocity ball (the twists the search evaluates).
+        spec = CONTROLLERS["jax"].spec
+        w = jnp.ones(P)
+        f2 = jax.jit(ctl.loop_objective2(spec, state, jnp.asarray(desired), w, SETTINGS.radius))
+        for _ in range(5):
+            x = rng.standard_normal(12)
+            x *= SETTINGS.radius * rng.uniform(0, 1) / np.linalg.norm(x)
+            want = float(dj.controller_objective(spec, state, jnp.asarray(desired), w, x)) ** 2
+            np.testing.assert_allclose(float(f2(jnp.asarray(x))), want, rtol=1e-12)
         q, info = CONTROLLERS["jax"](state, desired)
         q0, info0 = blind(state, desired)
         if gate_open:
