@@ -31,7 +31,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from dirigid_jax import _checks
-from dirigid_jax._math import safe_normalize, safe_sqrt
+from dirigid_jax._math import safe_norm, safe_normalize, safe_sqrt
 from dirigid_jax._pytree import is_concrete, is_host_value, pytree_dataclass
 
 __all__ = [
@@ -63,41 +63,6 @@ Scalar = Float[Array, ""]
 _TINY = 1e-30
 
 
-# 3-vector algebra written out by components. Under ``vmap`` over points (Eq. 9 on every point)
-# each becomes elementwise arithmetic that XLA fuses into the surrounding loop, where
-# ``jnp.dot`` / ``@`` on a 3-vector become batched dot products (separate, unfused kernels on the
-# CPU) and a norm a reduction over a trailing axis of 3, with transposes around them.
-
-
-def _dot(a: Array, b: Array) -> Array:
-    """``a . b`` over the trailing axis of 3."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _norm(v: Array) -> Array:
-    """:func:`safe_norm` of a 3-vector (gradient 0 at 0), by components."""
-    sq = _dot(v, v)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
-def _normalize(v: Array) -> Array:
-    """:func:`safe_normalize` of a 3-vector (0 at 0), by components."""
-    n = _norm(v)
-    pos = n > 0
-    return jnp.where(pos[..., None], v / jnp.where(pos, n, 1.0)[..., None], 0.0)
-
-
-def _mat(r: Array, v: Array) -> Array:
-    """``r @ v`` for a 3 x 3 ``r``, by components."""
-    return jnp.stack([_dot(r[k], v) for k in range(3)], axis=-1)
-
-
-def _mat_t(r: Array, v: Array) -> Array:
-    """``r.T @ v`` for a 3 x 3 ``r``, by components."""
-    return jnp.stack([_dot(r[:, k], v) for k in range(3)], axis=-1)
-
-
 def _safe_div(a: Scalar, b: Scalar) -> Scalar:
     ok = jnp.abs(b) > _TINY
     return jnp.where(ok, a / jnp.where(ok, b, 1.0), jnp.inf)
@@ -105,9 +70,9 @@ def _safe_div(a: Scalar, b: Scalar) -> Scalar:
 
 def _sphere_entry(m: Vec3, delta: Vec3, radius: Scalar) -> tuple[Bool[Array, ""], Scalar]:
     """Entry of p + t*delta into the ball |x - c| <= r, with m = p - c, for p outside the ball."""
-    b = _dot(m, delta)
-    c = _dot(m, m) - radius**2
-    a = _dot(delta, delta)
+    b = jnp.dot(m, delta)
+    c = jnp.dot(m, m) - radius**2
+    a = jnp.dot(delta, delta)
     disc = b * b - a * c
     hit = (c > 0) & (b < 0) & (disc > 0)
     # Stable root: t = c / (-b + sqrt(disc)) (the smaller root, no division by a).
@@ -119,11 +84,11 @@ def _cylinder_side_entry(
     m: Vec3, delta: Vec3, axis: Vec3, radius: Scalar, s_min: Scalar, s_max: Scalar
 ) -> tuple[Bool[Array, ""], Scalar]:
     """Entry through the curved side of {|x_perp| <= r, s_min <= s <= s_max}, m = p - origin."""
-    m_perp = m - _dot(m, axis) * axis
-    d_perp = delta - _dot(delta, axis) * axis
+    m_perp = m - jnp.dot(m, axis) * axis
+    d_perp = delta - jnp.dot(delta, axis) * axis
     # Same algebra as the sphere, on the components perpendicular to the axis.
     hit, t = _sphere_entry(m_perp, d_perp, radius)
-    s = _dot(m + t * delta, axis)
+    s = jnp.dot(m + t * delta, axis)
     hit = hit & (s >= s_min) & (s <= s_max)
     return hit, jnp.where(hit, t, 1.0)
 
@@ -174,7 +139,7 @@ def _kink_normal(d0: Scalar, d1: Scalar, g0: Vec3, g1: Vec3) -> Vec3:
     g_out = jnp.maximum(d0, 0.0) * g0 + jnp.maximum(d1, 0.0) * g1
     w0 = jnp.where(d0 > d1, 1.0, jnp.where(d0 == d1, 0.5, 0.0)).astype(d0.dtype)
     g_in = w0 * g0 + (1.0 - w0) * g1
-    return _normalize(jnp.where(outside, g_out, g_in))
+    return safe_normalize(jnp.where(outside, g_out, g_in))
 
 
 @pytree_dataclass
@@ -189,10 +154,10 @@ class Sphere(_Primitive):
         object.__setattr__(self, "radius", _as_scalar("Sphere.radius", self.radius))
 
     def sdf(self, x: Vec3) -> Scalar:
-        return _norm(x - self.center) - self.radius
+        return safe_norm(x - self.center) - self.radius
 
     def outward_normal(self, x: Vec3) -> Vec3:
-        return _normalize(x - self.center)
+        return safe_normalize(x - self.center)
 
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
         return _sphere_entry(p - self.center, delta, self.radius)
@@ -217,14 +182,14 @@ class Plane(_Primitive):
         object.__setattr__(self, "normal", n)
 
     def sdf(self, x: Vec3) -> Scalar:
-        return _dot(x - self.point, self.normal)
+        return jnp.dot(x - self.point, self.normal)
 
     def outward_normal(self, x: Vec3) -> Vec3:
         return self.normal
 
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
         s0 = self.sdf(p)
-        rate = _dot(delta, self.normal)
+        rate = jnp.dot(delta, self.normal)
         t = _safe_div(s0, -rate)
         hit = (s0 > 0) & (rate < 0) & (t < 1.0)
         return hit, jnp.where(hit, t, 1.0)
@@ -245,25 +210,25 @@ class Capsule(_Primitive):
 
     def sdf(self, x: Vec3) -> Scalar:
         w = self.b - self.a
-        ww = _dot(w, w)
+        ww = jnp.dot(w, w)
         s = jnp.clip(
-            jnp.where(ww > 0, _dot(x - self.a, w) / jnp.where(ww > 0, ww, 1.0), 0.0), 0.0, 1.0
+            jnp.where(ww > 0, jnp.dot(x - self.a, w) / jnp.where(ww > 0, ww, 1.0), 0.0), 0.0, 1.0
         )
-        return _norm(x - (self.a + s * w)) - self.radius
+        return safe_norm(x - (self.a + s * w)) - self.radius
 
     def outward_normal(self, x: Vec3) -> Vec3:
         # From the closest point of the segment (the clamp's own derivative is orthogonal).
         w = self.b - self.a
-        ww = _dot(w, w)
+        ww = jnp.dot(w, w)
         s = jnp.clip(
-            jnp.where(ww > 0, _dot(x - self.a, w) / jnp.where(ww > 0, ww, 1.0), 0.0), 0.0, 1.0
+            jnp.where(ww > 0, jnp.dot(x - self.a, w) / jnp.where(ww > 0, ww, 1.0), 0.0), 0.0, 1.0
         )
-        return _normalize(x - (self.a + s * w))
+        return safe_normalize(x - (self.a + s * w))
 
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
         w = self.b - self.a
-        length = _norm(w)
-        axis = _normalize(w)
+        length = safe_norm(w)
+        axis = safe_normalize(w)
         hits = []
         ts = []
         h, t = _cylinder_side_entry(p - self.a, delta, axis, self.radius, 0.0, length)
@@ -302,23 +267,18 @@ class Cylinder(_Primitive):
 
     def sdf(self, x: Vec3) -> Scalar:
         m = x - self.center
-        s = _dot(m, self.axis)
-        rho = _norm(m - s * self.axis)
-        d0 = rho - self.radius
-        d1 = jnp.abs(s) - self.half_length
-        e0, e1 = jnp.maximum(d0, 0.0), jnp.maximum(d1, 0.0)
-        sq = e0 * e0 + e1 * e1
-        pos = sq > 0
-        outside = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-        return jnp.minimum(jnp.maximum(d0, d1), 0.0) + outside
+        s = jnp.dot(m, self.axis)
+        rho = safe_norm(m - s * self.axis)
+        d = jnp.stack([rho - self.radius, jnp.abs(s) - self.half_length])
+        return jnp.minimum(jnp.max(d), 0.0) + safe_norm(jnp.maximum(d, 0.0))
 
     def outward_normal(self, x: Vec3) -> Vec3:
         m = x - self.center
-        s = _dot(m, self.axis)
+        s = jnp.dot(m, self.axis)
         radial = m - s * self.axis
-        d0 = _norm(radial) - self.radius
+        d0 = safe_norm(radial) - self.radius
         d1 = jnp.abs(s) - self.half_length
-        return _kink_normal(d0, d1, _normalize(radial), _sign(s) * self.axis)
+        return _kink_normal(d0, d1, safe_normalize(radial), _sign(s) * self.axis)
 
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
         m = p - self.center
@@ -327,14 +287,14 @@ class Cylinder(_Primitive):
         )
         hits = [h_side]
         ts = [t_side]
-        s0 = _dot(m, self.axis)
-        rate = _dot(delta, self.axis)
+        s0 = jnp.dot(m, self.axis)
+        rate = jnp.dot(delta, self.axis)
         for sign in (1.0, -1.0):
             # Cap plane sign*s = half_length, entered from sign*s > half_length.
             above = sign * s0 - self.half_length
             t = _safe_div(above, -sign * rate)
             at = m + jnp.where(jnp.isfinite(t), t, 0.0) * delta
-            radial = _norm(at - _dot(at, self.axis) * self.axis)
+            radial = safe_norm(at - jnp.dot(at, self.axis) * self.axis)
             h = (above > 0) & (sign * rate < 0) & (t < 1.0) & (radial <= self.radius)
             hits.append(h)
             ts.append(jnp.where(h, t, 1.0))
@@ -363,21 +323,21 @@ class Box(_Primitive):
         object.__setattr__(self, "rotation", rotation)
 
     def sdf(self, x: Vec3) -> Scalar:
-        local = _mat_t(self.rotation, x - self.center)
+        local = self.rotation.T @ (x - self.center)
         q = jnp.abs(local) - self.half_extents
-        return _norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q), 0.0)
+        return safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q), 0.0)
 
     def outward_normal(self, x: Vec3) -> Vec3:
-        local = _mat_t(self.rotation, x - self.center)
+        local = self.rotation.T @ (x - self.center)
         q = jnp.abs(local) - self.half_extents
         top = q == jnp.max(q)
         g_in = top / jnp.sum(top)  # the largest q's axis (shared equally at a tie)
         g = jnp.where(jnp.any(q > 0), jnp.maximum(q, 0.0), g_in.astype(q.dtype))
-        return _normalize(_mat(self.rotation, g * _sign(local)))
+        return safe_normalize(self.rotation @ (g * _sign(local)))
 
     def ray_entry(self, p: Vec3, delta: Vec3) -> tuple[Bool[Array, ""], Scalar]:
-        lp = _mat_t(self.rotation, p - self.center)
-        ld = _mat_t(self.rotation, delta)
+        lp = self.rotation.T @ (p - self.center)
+        ld = self.rotation.T @ delta
         moving = jnp.abs(ld) > _TINY
         inv = 1.0 / jnp.where(moving, ld, 1.0)
         t1 = (-self.half_extents - lp) * inv
@@ -557,10 +517,10 @@ def project_given(
     lam_ray = jnp.where(hit_ray, _pick(ts, k_ray), 1.0)
     entry = p + lam_ray * delta
     n_ray = _pick(_each(runs, lambda q: q.outward_normal(entry)), k_ray)
-    hit = jnp.where(inside, _dot(v, n_in) < 0.0, hit_ray)
+    hit = jnp.where(inside, jnp.dot(v, n_in) < 0.0, hit_ray)
     lam = jnp.where(inside, 0.0, lam_ray)
     n = jnp.where(inside, n_in, n_ray)
-    projected = v - (1.0 - lam) * _dot(n, v) * n
+    projected = v - (1.0 - lam) * jnp.dot(n, v) * n
     return jnp.where(hit, projected, v)
 
 
