@@ -71,6 +71,7 @@ __all__ = [
     "benchmark_desired_motion",
     "clamp_weighted",
     "controller_objective",
+    "loop_objective2",
     "new_control",
     "stretching_correction",
 ]

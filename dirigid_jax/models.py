@@ -212,8 +212,9 @@ def component_velocities(
     The same formulas (Eq. 5-8 and the benchmark's) on (G, P) and (3, G, P) arrays, so that
     the point axis is innermost and contiguous: XLA's CPU code then runs every term as one
     vector loop over the points, where the (P, G, 3) layout's innermost axis of 3 (or 2) does
-    not vectorise. At P = 1 500 on the CPU one objective evaluation of the controller takes about
-    half the time, its value and gradient about 0.55x (``benchmarks/controller_time.py``).
+    not vectorise. For the 1 500-point cloth on the CPU, one evaluation of the controller's
+    objective took 0.48x the time of that layout and its value and gradient 0.53x (no obstacles;
+    with a table plane, whose Eq. 9 this does not change, 0.47x and 0.69x).
     ``points_t`` is ``state.points.T``, passed so that a caller evaluating many twists at one
     state transposes once.
     """
@@ -436,15 +437,15 @@ _batch_predict_jit = jax.jit(_batched)
 _batch_predict_checked_jit = {flag: _checked(_batched, flag) for flag in (True, False)}
 
 
+_SMALL = 64  # values up to which _all_finite goes through Python floats
+
+
 def _all_finite(a: np.ndarray) -> bool:
     """``np.isfinite(a).all()``; for a handful of values (one twist) through Python floats,
     which right after a JAX call costs about half of NumPy's two ufunc dispatches (measured)."""
     if a.size <= _SMALL:
         return all(map(math.isfinite, a.ravel().tolist()))
     return bool(np.isfinite(a).all())
-
-
-_SMALL = 64
 
 
 def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any:
