@@ -38,7 +38,7 @@ class Gradient(enum.StrEnum):
 class Layout(enum.StrEnum):
     """How the model's formulas are laid out for XLA (same numbers either way)."""
 
-    FUSED = "fused"  # all grippers on (P, G) arrays: lowest latency for one twist
+    FUSED = "fused"  # all grippers at once, component-major inside: lowest latency for one twist
     PER_GRIPPER = "per_gripper"  # gripper by gripper on (P,) arrays: fastest under vmap
 
 
