@@ -35,7 +35,7 @@ import _timing
 import dirigid_jax as dj
 from dirigid_jax import controllers as ctl
 from dirigid_jax import obstacles as ob
-from dirigid_jax.constraints import ConstraintSettings, build_constraints, build_constraints_core
+from dirigid_jax.constraints import ConstraintSettings, build_constraints_core
 from dirigid_jax.projection import project_dykstra
 
 PAPER_TABLE_I_S = {
@@ -138,14 +138,7 @@ def profile(c, state, desired, q, info) -> dict:
             spec.gripper_obstacles,
         )
 
-    cs = build_constraints(
-        spec.settings,
-        state.points,
-        state.gripper_pos,
-        spec.obj.rest_distances,
-        spec.pairs,
-        spec.gripper_obstacles,
-    )
+    cs = jax.jit(build_of(spec, state))(state.points)
     # A projection as the loop meets it: the command plus a gradient-sized step off it.
     step = 0.5 * float(cs.radius) * np.random.default_rng(3).standard_normal(12)
     x_proj = jax.numpy.asarray(np.asarray(q).reshape(-1) + step)

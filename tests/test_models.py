@@ -45,6 +45,13 @@ def _cases():
 CASES = _cases()
 
 
+def _random_object(rng, kind, slack):
+    """A cloth (two corner grasps) or a 9-point rope held at one end ("rope1") or both."""
+    if kind == "cloth":
+        return cloth_case(rng, slack=slack)
+    return rope_case(rng, 9, 1 if kind == "rope1" else 2, slack)
+
+
 @pytest.mark.parametrize("case", range(len(CASES)))
 def test_directional_jacobian_matches_reference(case):
     pts, rest, grasp, pos, rot, twist = CASES[case]
@@ -151,10 +158,7 @@ def test_reach_bound_bounds_every_point_speed(seed, kind, slack, share):
     from dirigid_jax.models import reach_bound
 
     rng = np.random.default_rng(seed)
-    if kind == "cloth":
-        pts, rest, grasp, pos, rot = cloth_case(rng, slack=slack)
-    else:
-        pts, rest, grasp, pos, rot = rope_case(rng, 9, 1 if kind == "rope1" else 2, slack)
+    pts, rest, grasp, pos, rot = _random_object(rng, kind, slack)
     obj = dj.DeformableObject.create(rest, grasp)
     state = dj.ObjectState.create(pts, pos, rot)
     g = grasp.shape[0]
@@ -298,10 +302,7 @@ def test_finite_at_zero_twist_held_and_coincident_points(obstacles):
 )
 def test_weight_ranges(seed, kind, slack, k):
     rng = np.random.default_rng(seed)
-    if kind == "cloth":
-        pts, rest, grasp, _, _ = cloth_case(rng, slack=slack)
-    else:
-        pts, rest, grasp, _, _ = rope_case(rng, 9, 1 if kind == "rope1" else 2, slack)
+    pts, rest, grasp, _, _ = _random_object(rng, kind, slack)
     obj = dj.DeformableObject.create(rest, grasp)
     theta = np.asarray(obj.geometry.theta)
     np.testing.assert_allclose(theta.sum(axis=1), 1.0, atol=1e-12)
