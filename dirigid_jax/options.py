@@ -19,9 +19,11 @@ E = TypeVar("E", bound=enum.Enum)
 class Backend(enum.StrEnum):
     """Projection onto the feasible set C (:mod:`dirigid_jax.projection`)."""
 
-    JAX = "jax"  # Dykstra's projections inside jit, Clarabel fallback through a host callback
+    # Inside jit: the closed form where it applies (no active cone, one half-space per
+    # gripper), else Dykstra's projections, Clarabel fallback through a host callback.
+    JAX = "jax"
     CLARABEL = "clarabel"  # Clarabel's interior-point SOCP on the host, reached by a callback
-    # Dykstra's projections only, no host callback: NOT_CONVERGED (and the safe command) where
+    # The closed form or Dykstra's projections, no host callback: NOT_CONVERGED (and the safe command) where
     # "jax" would fall back to Clarabel; the compiled programs can then be stored by JAX's
     # persistent compilation cache and serialized by jax.export, which programs with host
     # callbacks cannot.

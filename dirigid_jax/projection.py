@@ -9,10 +9,13 @@ Three backends (:class:`~dirigid_jax.options.Backend`) behind :func:`project`:
   interior-point answer is refined by :func:`polish` (Newton steps on the active set's KKT
   system). It runs on the host; inside ``jit`` it is reached through :func:`jax.pure_callback`
   (:func:`project_clarabel_in_jit`) -- the documented jit boundary.
-* ``"jax"``: Dykstra's alternating projections onto the balls, the half-spaces and the cones, a
-  bounded number of sweeps, entirely in ``jit``. If it does not reach the tolerance it reports
+* ``"jax"``: entirely in ``jit``. Where :func:`separable` holds (no active stretching cone, each
+  gripper's ball cut by at most one half-space of its own: the controllers' sets while the
+  object is slack) the exact answer in closed form (:func:`project_ball_halfspace`); otherwise
+  Dykstra's alternating projections onto the balls, the half-spaces and the cones, a
+  bounded number of sweeps. If they do not reach the tolerance it reports
   so and falls back to Clarabel through the same callback (status ``FALLBACK``).
-* ``"dykstra"``: the same sweeps without the fallback (``NOT_CONVERGED`` where ``"jax"`` would
+* ``"dykstra"``: the same without the fallback (``NOT_CONVERGED`` where ``"jax"`` would
   fall back): no host callback, so the programs that use it can be kept by JAX's persistent
   compilation cache and serialized by ``jax.export``.
 
@@ -47,13 +50,16 @@ __all__ = [
     "DYKSTRA_SWEEPS",
     "FEASIBILITY_TOL",
     "LOOP_PROJECTOR",
+    "RETRY_TOL",
     "ClarabelProjector",
     "polish",
     "project",
+    "project_ball_halfspace",
     "project_clarabel_host",
     "project_clarabel_in_jit",
     "project_dykstra",
     "project_in_jit",
+    "separable",
 ]
 
 # Feasibility tolerance of a projection (velocity units, m/s or rad/s). Clarabel is run at
@@ -62,6 +68,8 @@ __all__ = [
 # stops when every constraint holds within this and a sweep moves x by less than 1e-11.
 FEASIBILITY_TOL = 1e-9
 DYKSTRA_SWEEPS = 500
+# Clarabel's tolerance for the one retry of a solve that stopped on a numerical error.
+RETRY_TOL = 1e-10
 DYKSTRA_STEP_TOL = 1e-11
 
 
@@ -151,7 +159,26 @@ class ClarabelProjector:
         self._settings.static_regularization_constant = 1e-12
         self._settings.iterative_refinement_reltol = 1e-15
         self._settings.iterative_refinement_abstol = 1e-15
+        # At 1e-14 Clarabel stops with NumericalError or InsufficientProgress on a few
+        # projections (13 of 400 random ball-and-half-space sets, measured); the same problem at
+        # 1e-10 is solved ("AlmostSolved" in all 13): such a solve is retried once at that
+        # tolerance by a fresh solver, then polished.
+        self._retry_settings = clarabel.DefaultSettings()
+        for name in (
+            "verbose",
+            "presolve_enable",
+            "input_sparse_dropzeros",
+            "max_iter",
+            "tol_ktratio",
+            "static_regularization_constant",
+            "iterative_refinement_reltol",
+            "iterative_refinement_abstol",
+        ):
+            setattr(self._retry_settings, name, getattr(self._settings, name))
+        for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
+            setattr(self._retry_settings, name, max(tol, RETRY_TOL))
         self.solves = 0
+        self.retries = 0
 
     @property
     def cached_structures(self) -> int:
@@ -205,10 +232,18 @@ class ClarabelProjector:
                 self._solvers[key] = (solver, (raw[0], a.copy(), b.copy(), cu.copy(), raw[4]))
             sol = solver.solve()
             self.solves += 1
+            retried = str(sol.status) in ("NumericalError", "InsufficientProgress")
+            if retried:
+                amat, bb, q, cones = _problem(
+                    x0, float(radius), a, b, cg, cu, float(cone_cos), bool(per_gripper)
+                )
+                p = scipy.sparse.identity(n, format="csc")
+                sol = clarabel.DefaultSolver(p, q, amat, bb, cones, self._retry_settings).solve()
+                self.retries += 1
         status = str(sol.status)
         x = np.asarray(sol.x, dtype=float)
         if status in ("Solved", "AlmostSolved"):
-            if self.polish:
+            if self.polish or retried:
                 x = polish(x0, x, float(radius), a, b, cg, cu, float(cone_cos), per_gripper)
             return x, int(Status.SOLVED), int(sol.iterations)
         if "Infeasible" in status and "Dual" not in status:
@@ -452,6 +487,66 @@ def _empty(c: ConstraintSet) -> Array:
     return jnp.any(c.halfspace_offset < -norms * c.radius)
 
 
+def separable(c: ConstraintSet) -> Array | bool:
+    """Whether C is, gripper by gripper, a velocity ball cut by at most one half-space of that
+    gripper alone, with no active stretching cone: the case :func:`project_ball_halfspace`
+    solves exactly. ``False`` when the shapes rule it out (decided at trace time), else a
+    boolean array: the half-space rows off their own ball's block are checked, and the cones'
+    ``cone_active``."""
+    num_h, n = c.halfspace_normal.shape
+    num_b = c.num_balls
+    if num_h not in (0, num_b) or (num_h and num_b != c.num_grippers):
+        return False
+    ok = ~c.cone_active if c.cone_gripper.shape[0] else jnp.asarray(True)
+    if num_h:
+        own = np.kron(np.eye(num_b, dtype=bool), np.ones((1, n // num_b), dtype=bool))
+        ok = ok & jnp.all(jnp.where(own, True, c.halfspace_normal == 0))
+    return ok
+
+
+def project_ball_halfspace(x0: Float[Array, " n"], c: ConstraintSet) -> ProjectionResult:
+    """Exact nearest point of C where :func:`separable` holds, in closed form (pure, no loop).
+
+    Each ball's block y of ``x0`` is projected onto ``B = {|z| <= r}`` cut by its half-space
+    ``H = {a . z <= b}``: y itself if it lies in both; else ``P_H(y)`` if that lies in B, or
+    ``P_B(y)`` if that lies in H (either is then the nearest point of the smaller set B ∩ H);
+    else the nearest point of the circle where both boundaries meet: the centre ``b a / |a|^2``
+    plus ``sqrt(r^2 - b^2 / |a|^2)`` along the part of y orthogonal to a. An empty C (a
+    half-space that excludes its ball) gives ``INFEASIBLE`` and zero, as Dykstra's sweeps do.
+    """
+    dtype = x0.dtype
+    num_b = c.num_balls
+    r = c.radius.astype(dtype)
+    y = x0.reshape(num_b, -1)
+    ny = safe_norm(y)[:, None]
+    p_ball = jnp.where(ny > r, y * (r / jnp.where(ny > 0, ny, 1.0)), y)
+    if c.halfspace_normal.shape[0]:
+        k = y.shape[1]
+        a = c.halfspace_normal.astype(dtype).reshape(num_b, num_b, k)[
+            jnp.arange(num_b), jnp.arange(num_b)
+        ]  # each row's own block: (B, k)
+        b = c.halfspace_offset.astype(dtype)[:, None]
+        aa = jnp.sum(a * a, axis=1, keepdims=True)
+        aa_safe = jnp.where(aa > 0, aa, 1.0)
+        ay = jnp.sum(a * y, axis=1, keepdims=True)
+        p_half = jnp.where((ay > b) & (aa > 0), y - (ay - b) / aa_safe * a, y)
+        half_in_ball = safe_norm(p_half)[:, None] <= r
+        ball_in_half = (jnp.sum(a * p_ball, axis=1, keepdims=True) <= b) | (aa == 0)
+        centre = b / aa_safe * a
+        rho = jnp.sqrt(jnp.maximum(r * r - b * b / aa_safe, 0.0))
+        w = y - ay / aa_safe * a
+        circle = centre + rho * safe_normalize(w)
+        out = jnp.where(half_in_ball, p_half, jnp.where(ball_in_half, p_ball, circle))
+    else:
+        out = p_ball
+    x = out.reshape(x0.shape)
+    empty = _empty(c)
+    status = jnp.where(empty, Status.INFEASIBLE, Status.SOLVED).astype(jnp.int32)
+    return ProjectionResult(
+        jnp.where(empty, jnp.zeros_like(x), x), status, jnp.asarray(0, jnp.int32)
+    )
+
+
 def project_dykstra(
     x0: Float[Array, " n"],
     c: ConstraintSet,
@@ -523,12 +618,24 @@ def project_in_jit(
     backend: Backend | str = Backend.JAX,
     projector: ClarabelProjector | None = None,
 ) -> ProjectionResult:
-    """Projection usable inside jit: ``"jax"`` (Dykstra, Clarabel fallback), ``"dykstra"``
-    (Dykstra alone: no host callback) or ``"clarabel"``."""
+    """Projection usable inside jit: ``"jax"`` (the closed form where :func:`separable` holds,
+    else Dykstra; Clarabel fallback), ``"dykstra"`` (the same without the fallback: no host
+    callback) or ``"clarabel"``."""
     b = resolve(Backend, backend, "backend")
     if b is Backend.CLARABEL:
         return project_clarabel_in_jit(x0, c, projector)
-    res = project_dykstra(x0, c)
+    closed = separable(c)
+    if closed is False:
+        res = project_dykstra(x0, c)
+    else:
+        # The controllers' common case (no active cone; each gripper's ball cut by its own
+        # collision half-space) in closed form: exact, where the sweeps stop at 1e-11 or at
+        # their cap. A rope-29 call of the new controller runs 2 040 kernels instead of 3 370
+        # (XLA's profile) and takes 0.955x the time, the 1 500-point cloth's 0.98x (the same
+        # commands; probes alternated in one process).
+        res = jax.lax.cond(
+            closed, lambda x: project_ball_halfspace(x, c), lambda x: project_dykstra(x, c), x0
+        )
     if b is Backend.DYKSTRA:
         return res
     need = res.status == Status.NOT_CONVERGED

@@ -16,7 +16,13 @@ from dirigid_jax import obstacles as ob
 from dirigid_jax.constraints import ConstraintSet, ConstraintSettings
 from dirigid_jax.constraints import max_violation as _max_violation
 from dirigid_jax.optimize import central_gradient
-from dirigid_jax.projection import ClarabelProjector, project, project_dykstra
+from dirigid_jax.projection import (
+    ClarabelProjector,
+    project,
+    project_ball_halfspace,
+    project_dykstra,
+    separable,
+)
 from dirigid_jax.results import Status
 from tests import reference as ref
 
@@ -205,7 +211,9 @@ def test_dykstra_backend_is_dykstra_alone_and_says_where_it_stops():
         sweeps = project_dykstra(jnp.asarray(x0), c)
         with_fallback = project(x0, c, backend="jax")
         assert int(alone.status) == int(sweeps.status)
-        np.testing.assert_array_equal(np.asarray(alone.x), np.asarray(sweeps.x))
+        # The same sweeps, compiled as one branch of the closed form's lax.cond (the cones are
+        # active here, so that branch runs): equal to rounding, as XLA may fuse them differently.
+        np.testing.assert_allclose(np.asarray(alone.x), np.asarray(sweeps.x), rtol=0, atol=1e-15)
         if int(alone.status) == Status.NOT_CONVERGED:
             stopped += 1
             assert int(with_fallback.status) == Status.FALLBACK
@@ -293,6 +301,138 @@ def test_projection_backends_match_cvxpy_and_kkt(seed, bound):
         for y in ys:
             if float(max_violation(jnp.asarray(y), c)) <= 0.0:
                 assert (x0 - x) @ (y - x) <= 1e-7
+
+
+def _ball_halfspace_case(x0, c) -> str:
+    """Which of the closed form's four answers applies (plain NumPy, per the textbook cases)."""
+    r = float(c.radius)
+    a, b = np.asarray(c.halfspace_normal), np.asarray(c.halfspace_offset)
+    cases = []
+    for g in range(c.num_grippers):
+        y, ag = x0[6 * g : 6 * g + 6], a[g, 6 * g : 6 * g + 6]
+        if np.linalg.norm(y) <= r and ag @ y <= b[g]:
+            cases.append("inside")
+        elif np.linalg.norm(y - max(ag @ y - b[g], 0.0) / (ag @ ag) * ag) <= r:
+            cases.append("half-space")
+        elif ag @ (y * min(1.0, r / np.linalg.norm(y))) <= b[g]:
+            cases.append("ball")
+        else:
+            cases.append("circle")
+    return ",".join(cases)
+
+
+def test_closed_form_projection_is_the_nearest_point_of_each_ball_and_half_space():
+    # Offsets down to -0.3 (a gripper that must move away, down to an empty C) and starts from
+    # inside to far outside: every one of the closed form's four answers and empty sets.
+    seen, empty = set(), 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        c = _random_set(rng, cones=False, offset=0.3)
+        x0 = rng.standard_normal(12) * rng.choice([0.05, 0.3, 1.0])
+        assert bool(separable(c))
+        res = project(x0, c, backend="jax")
+        closed = project_ball_halfspace(jnp.asarray(x0), c)
+        np.testing.assert_array_equal(np.asarray(res.x), np.asarray(closed.x))
+        assert int(res.iterations) == 0  # no sweep ran: the closed form answered
+        if np.any(np.asarray(c.halfspace_offset) < -float(c.radius)):
+            assert int(res.status) == Status.INFEASIBLE
+            np.testing.assert_array_equal(np.asarray(res.x), 0.0)
+            empty += 1
+            continue
+        assert int(res.status) == Status.SOLVED
+        seen.update(_ball_halfspace_case(x0, c).split(","))
+        status, x_ref, _, _ = _cvxpy_projection(x0, c)
+        assert status in ("optimal", "optimal_inaccurate")
+        np.testing.assert_allclose(np.asarray(res.x), x_ref, atol=REFERENCE_TOL)
+        assert float(max_violation(res.x, c)) <= 1e-15
+        sweeps = project_dykstra(jnp.asarray(x0), c)
+        if int(sweeps.status) == Status.SOLVED:
+            np.testing.assert_allclose(np.asarray(res.x), np.asarray(sweeps.x), atol=1e-10)
+    assert seen == {"inside", "half-space", "ball", "circle"} and empty >= 1
+
+
+def test_closed_form_projection_at_its_singular_points():
+    a = np.zeros((2, 12))
+    a[0, 2] = -1.0  # gripper 0: a table below, v_z >= -b
+    base = _random_set(np.random.default_rng(0), cones=False)
+
+    def with_rows(rows, offsets):
+        return ConstraintSet(
+            radius=jnp.asarray(0.2),
+            halfspace_normal=jnp.asarray(rows),
+            halfspace_offset=jnp.asarray(offsets),
+            cone_gripper=base.cone_gripper,
+            cone_axis=base.cone_axis,
+            cone_active=jnp.asarray(False),
+            cone_cos=0.4,
+            num_grippers=2,
+        )
+
+    cases = [
+        (np.zeros(12), with_rows(a, [0.1, 0.0])),  # the centre: itself
+        (-np.eye(12)[2], with_rows(a, [0.2, 0.0])),  # along -a, the plane tangent to the ball
+        (-np.eye(12)[2], with_rows(a, [-0.2, 0.0])),  # C one point, v = (0, 0, 0.2)
+        (np.eye(12)[2], with_rows(a, [0.1, 0.0])),  # along a, the plane cuts the ball
+        (np.ones(12), with_rows(np.zeros((2, 12)), [0.0, 0.1])),  # empty rows: the balls alone
+    ]
+    for x0, c in cases:
+        res = project(x0, c, backend="jax")
+        assert int(res.status) == Status.SOLVED and int(res.iterations) == 0
+        x = np.asarray(res.x)
+        assert np.all(np.isfinite(x))
+        assert float(max_violation(res.x, c)) <= 1e-15
+        ref_x = np.asarray(project(x0, c, backend="clarabel").x)
+        np.testing.assert_allclose(x, ref_x, atol=REFERENCE_TOL)
+
+
+def test_separable_is_decided_by_the_shapes_the_rows_and_the_cones():
+    c = _random_set(np.random.default_rng(0), cones=False)
+    assert bool(separable(c))
+    assert not bool(separable(_random_set(np.random.default_rng(0), cones=True)))
+    joint = _random_set(np.random.default_rng(0), cones=False, bound=dj.VelocityBound.JOINT)
+    assert separable(joint) is False  # one ball over both grippers: known at trace time
+    a = np.zeros((2, 12))
+    a[0, 0], a[1, 0] = 1.0, -1.0  # both rows on gripper 0
+    shared = ConstraintSet(
+        radius=c.radius,
+        halfspace_normal=jnp.asarray(a),
+        halfspace_offset=jnp.asarray([0.1, 0.1]),
+        cone_gripper=c.cone_gripper,
+        cone_axis=c.cone_axis,
+        cone_active=jnp.asarray(False),
+        cone_cos=0.4,
+        num_grippers=2,
+    )
+    assert not bool(separable(shared))
+    res = project(np.ones(12), shared, backend="jax")  # Dykstra's sweeps answer instead
+    assert int(res.status) == Status.SOLVED and int(res.iterations) > 0
+
+
+# Seeds of _random_set(cones=False, offset=0.3) whose projection Clarabel at 1e-14 stopped with
+# NumericalError or InsufficientProgress (found by a search over 400 seeds).
+CLARABEL_RETRY_SEEDS = (46, 71, 126)
+
+
+def test_clarabel_retries_a_numerical_stop_at_a_looser_tolerance():
+    for seed in CLARABEL_RETRY_SEEDS:
+        rng = np.random.default_rng(seed)
+        c = _random_set(rng, cones=False, offset=0.3)
+        x0 = rng.standard_normal(12) * rng.choice([0.05, 0.3, 1.0])
+        projector = ClarabelProjector()
+        x, status, _ = projector.solve(
+            x0,
+            float(c.radius),
+            np.asarray(c.halfspace_normal),
+            np.asarray(c.halfspace_offset),
+            np.asarray(c.cone_gripper),
+            np.asarray(c.cone_axis),
+            c.cone_cos,
+            False,
+        )
+        assert projector.retries == 1
+        assert status == Status.SOLVED
+        exact = np.asarray(project_ball_halfspace(jnp.asarray(x0), c).x)
+        np.testing.assert_allclose(x, exact, atol=REFERENCE_TOL)
 
 
 def test_infeasible_set_gives_status_and_zero_motion():
