@@ -1,7 +1,8 @@
-"""XLA's CPU code generators side by side: compile and run time, default against classic emitters.
+"""XLA's CPU options side by side: compile and run time, XLA's defaults against two alternatives.
 
-With and without ``--xla_cpu_use_fusion_emitters=false`` (XLA's classic fusion emitters), both at
-XLA's default optimisation level, in one run.
+XLA's defaults; ``--xla_cpu_use_fusion_emitters=false`` (XLA's classic fusion emitters); and
+``--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED`` (XLA's scheduler that orders
+the operations for memory instead of for running independent ones concurrently), in one run.
 
     python benchmarks/xla_cpu_flags.py --out FILE.json [--quick] [--rounds 2]
 
@@ -14,11 +15,13 @@ start of the task scenes:
   default settings): the first call (tracing and compiling included) and the median of 10 more;
 * the new controller in the closed loop (:func:`~dirigid_jax.loop.paper_controller`): likewise;
 * batched scoring (:func:`dirigid_jax.scoring.score`, rope 39 with a table below it, float32,
-  2^16 candidates in chunks of 8192): candidates per second.
+  2^16 candidates in chunks of 8192): candidates per second;
+* the new controller's call on ``controller_time.py``'s synthetic states (rope 29, cloth 30 x 50,
+  stretching inactive, the table plane below): the bare jitted call, median.
 
-The JSON gives every child's figures, the median per configuration, and the ratios (classic /
-default: below 1 means the classic emitters are faster). CPU only: on a GPU these flags do not
-apply.
+The JSON gives every child's figures, the median per configuration, and the ratios of each
+alternative over the defaults (below 1: the alternative takes less time, or, for candidates
+per second, scores fewer). CPU only: on a GPU these flags do not apply.
 """
 
 from __future__ import annotations
@@ -37,7 +40,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-CONFIGS = {"default": "", "classic_emitters": "--xla_cpu_use_fusion_emitters=false"}
+CONFIGS = {
+    "default": "",
+    "classic_emitters": "--xla_cpu_use_fusion_emitters=false",
+    "memory_scheduler": "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED",
+}
 SCENES = ("rope-matching-zig-path", "cloth-covering-two-cylinders")
 
 
@@ -88,6 +95,41 @@ def child(scenes: list[str]) -> dict[str, Any]:
     first = time.perf_counter() - t0
     t = _timing.median_seconds(lambda: score(problem, cands, chunk=8192), 7)
     out["scoring_rope39_table_float32"] = {"first_call_s": first, "candidates_per_s": (1 << 16) / t}
+    out["controller_call_ms"] = _synthetic_controller_ms()
+    return out
+
+
+def _synthetic_controller_ms() -> dict[str, float]:
+    """The new controller's bare jitted call on controller_time.py's slack synthetic states."""
+    import _timing
+    import controller_time as ct
+    import jax
+    import jax.numpy as jnp
+
+    from dirigid_jax import controllers as ctl
+    from dirigid_jax import obstacles as ob
+    from dirigid_jax.constraints import ConstraintSettings
+
+    table = (ob.Plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0]),)
+    out = {}
+    for label, kind, size, gamma_s in (
+        ("rope29", "rope", 29, 1.10),
+        ("cloth30x50", "cloth", (30, 50), 1.1667),
+    ):
+        rest_pos, obj, pairs, _ = ct.make_scene(kind, size, gamma_s)
+        c = ctl.NewController(
+            obj, pairs, obstacles=table, settings=ConstraintSettings(gamma_s=gamma_s), backend="jax"
+        )
+        state = ct.state_for(rest_pos, obj.grasp, False, gamma_s)
+        d = jnp.asarray(ct.desired_for(state))
+        w = jnp.ones(state.points.shape[0], d.dtype)
+        z = jnp.zeros(6 * obj.num_grippers, d.dtype)
+        jax.block_until_ready(ctl.new_control(c.spec, state, d, w, z))
+        reps = 61 if kind == "rope" else 21
+        t = _timing.median_seconds(
+            lambda: ctl.new_control(c.spec, state, d, w, z)[0], reps, warmup=2
+        )
+        out[label] = t * 1e3
     return out
 
 
@@ -135,19 +177,24 @@ def main(argv: list[str] | None = None) -> int:
         for label, rs in runs.items()
     }
     ratios = {
-        k: medians["classic_emitters"][k] / medians["default"][k]
-        for k in medians["default"]
-        if medians["default"][k] > 0
+        label: {
+            k: medians[label][k] / medians["default"][k]
+            for k in medians["default"]
+            if medians["default"][k] > 0
+        }
+        for label in CONFIGS
+        if label != "default"
     }
-    for k, v in ratios.items():
-        print(f"{k}: classic / default = {v:.2f}")
+    for label, rs in ratios.items():
+        for k, v in rs.items():
+            print(f"{k}: {label} / default = {v:.2f}")
     payload = {
         "machine": _timing.machine(),
         "configs": CONFIGS,
         "rounds": rounds,
         "runs": runs,
         "medians": medians,
-        "ratios_classic_over_default": ratios,
+        "ratios_over_default": ratios,
     }
     _timing.write_json(args.out, payload)
     return 0
