@@ -15,7 +15,8 @@ multiplied by the counts the call reports: building the feasible set (the O(P^2)
 of Eq. 11, the avoidance vectors, the collision rows), objective evaluations and gradient
 evaluations (value and gradient) of the search's own objective (``loop_objective2``: the
 state's terms made once per call, outside the loop, as the call makes them), projections
-(Dykstra); ``dispatch_and_checks_ms`` is the
+(as the loop makes them without the Clarabel fallback: the closed form while no cone is
+active, Dykstra's sweeps otherwise); ``dispatch_and_checks_ms`` is the
 validated call minus the bare jitted function, ``rest_ms`` what the parts leave unexplained
 (line-search bookkeeping, the loop itself).
 """
@@ -36,7 +37,7 @@ import dirigid_jax as dj
 from dirigid_jax import controllers as ctl
 from dirigid_jax import obstacles as ob
 from dirigid_jax.constraints import ConstraintSettings, build_constraints_core
-from dirigid_jax.projection import project_dykstra
+from dirigid_jax.projection import project_in_jit
 
 PAPER_TABLE_I_S = {
     "rope-wrapping-cylinder": {"benchmark": 0.0055, "new": 0.0342},
@@ -154,7 +155,7 @@ def profile(c, state, desired, q, info) -> dict:
             int(info.gradient_evals),
         ),
         "projection": (
-            _in_loop_seconds(lambda cs: lambda x: project_dykstra(x, cs).x, x_proj, cs),
+            _in_loop_seconds(lambda cs: lambda x: project_in_jit(x, cs, "dykstra").x, x_proj, cs),
             int(info.projections),
         ),
     }

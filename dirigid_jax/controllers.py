@@ -330,10 +330,11 @@ class NewController:
         obstacles: what the model sees (Eq. 9), a primitive, a union or a sequence.
         settings: :class:`~dirigid_jax.ConstraintSettings` (dt, dq_max, l_c, gamma_s, s_s).
         optimizer: :class:`~dirigid_jax.OptimizerSettings`.
-        backend: projection backend, ``"jax"`` (Dykstra in the same jit, Clarabel fallback),
-            ``"dykstra"`` (Dykstra alone: no host callback, so JAX's persistent compilation
-            cache can keep the compiled call) or ``"clarabel"`` (Clarabel through a host
-            callback).
+        backend: projection backend, ``"jax"`` (in the same jit: the exact closed form while
+            no stretching cone is active, Dykstra's sweeps otherwise; Clarabel fallback),
+            ``"dykstra"`` (the same without the fallback: no host callback, so JAX's persistent
+            compilation cache can keep the compiled call) or ``"clarabel"`` (Clarabel through
+            a host callback).
         gripper_obstacles: what the grippers keep ``l_c`` from (Eq. 10); ``obstacles`` if None.
     """
 

@@ -660,7 +660,8 @@ def project(
         x0: (6G,) stacked twist.
         constraints: the feasible set (:func:`~dirigid_jax.constraints.build_constraints`).
         backend: ``"clarabel"`` (default here: Newton-polished, exact to ~1e-8), ``"jax"``
-            (Dykstra, Clarabel where it does not converge) or ``"dykstra"`` (Dykstra alone).
+            (the closed form where :func:`separable` holds, else Dykstra, Clarabel where it
+            does not converge) or ``"dykstra"`` (the same without Clarabel).
         projector: a :class:`ClarabelProjector` (solver cache); the module default otherwise.
 
     Returns:
