@@ -21,6 +21,7 @@ from dirigid_jax.projection import (
     project,
     project_ball_halfspace,
     project_dykstra,
+    project_in_jit,
     separable,
 )
 from dirigid_jax.results import Status
@@ -406,6 +407,25 @@ def test_separable_is_decided_by_the_shapes_the_rows_and_the_cones():
     assert not bool(separable(shared))
     res = project(np.ones(12), shared, backend="jax")  # Dykstra's sweeps answer instead
     assert int(res.status) == Status.SOLVED and int(res.iterations) > 0
+
+
+@pytest.mark.parametrize("backend", ["jax", "dykstra"])
+def test_projection_in_jit_composes_with_vmap_over_twists_and_over_sets(backend):
+    # Over twists the set is shared (its lax.cond stays a branch); over sets half have an active
+    # cone, so the batched predicate runs both branches and selects: each item as alone.
+    rng = np.random.default_rng(7)
+    sets = [_random_set(rng, cones=bool(k % 2), offset=0.05) for k in range(6)]
+    x0 = jnp.asarray(rng.standard_normal((6, 12)) * 0.3)
+    one = jax.jit(lambda x, c: project_in_jit(x, c, backend))
+    over_x = jax.jit(jax.vmap(lambda x: project_in_jit(x, sets[0], backend)))(x0)
+    batched = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sets)
+    over_c = jax.jit(jax.vmap(lambda x, c: project_in_jit(x, c, backend)))(x0, batched)
+    for k in range(6):
+        alone_x, alone_c = one(x0[k], sets[0]), one(x0[k], sets[k])
+        assert int(over_x.status[k]) == int(alone_x.status) == Status.SOLVED
+        assert int(over_c.status[k]) == int(alone_c.status)
+        np.testing.assert_allclose(np.asarray(over_x.x[k]), np.asarray(alone_x.x), atol=1e-15)
+        np.testing.assert_allclose(np.asarray(over_c.x[k]), np.asarray(alone_c.x), atol=1e-12)
 
 
 # Seeds of _random_set(cones=False, offset=0.3) whose projection Clarabel at 1e-14 stopped with
