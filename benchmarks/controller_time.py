@@ -10,15 +10,15 @@ pulled toward a goal offset). Medians over repeated calls, blocked on the output
 
 For the new controller (JAX backend) each row also carries ``profile``: where one call's time
 goes. Each part is timed inside one compiled loop of many calls (no dispatch in it; the spec and
-the state are the loop's arguments, as they are the call's) and
-multiplied by the counts the call reports: building the feasible set (the O(P^2) stretch ratio
-of Eq. 11, the avoidance vectors, the collision rows), objective evaluations and gradient
-evaluations (value and gradient) of the search's own objective (``loop_objective2``: the
-state's terms made once per call, outside the loop, as the call makes them), projections
-(as the loop makes them without the Clarabel fallback: the closed form while no cone is
-active, Dykstra's sweeps otherwise); ``dispatch_and_checks_ms`` is the
-validated call minus the bare jitted function, ``rest_ms`` what the parts leave unexplained
-(line-search bookkeeping, the loop itself).
+the state are the loop's arguments, as they are the call's) and multiplied by the counts the
+call reports: building the feasible set (Eq. 11's O(P^2) test of the stretch ratio, through
+the float32 screen for objects of 256 points or more; the avoidance vectors, the collision
+rows), objective evaluations and gradient evaluations (value and gradient) of the search's own
+objective (``loop_objective2``: the state's terms made once per call, outside the loop, as the
+call makes them), projections (as the loop makes them without the Clarabel fallback: the
+closed form while no cone is active, Dykstra's sweeps otherwise); ``dispatch_and_checks_ms``
+is the validated call minus the bare jitted function, ``rest_ms`` what the parts leave
+unexplained (line-search bookkeeping, the loop itself).
 """
 
 from __future__ import annotations
@@ -130,6 +130,7 @@ def profile(c, state, desired, q, info) -> dict:
         return jax.value_and_grad(objective_of(spec, state, d, w))
 
     def build_of(spec, state):
+        # As the call builds C: Eq. 11's test through the spec's float32 screen where it has one.
         return lambda pts: build_constraints_core(
             spec.settings,
             pts,
@@ -137,6 +138,9 @@ def profile(c, state, desired, q, info) -> dict:
             spec.obj.rest_distances,
             spec.pairs,
             spec.gripper_obstacles,
+            stretched=ctl.screened_stretch(
+                spec, dj.ObjectState(pts, state.gripper_pos, state.gripper_rot)
+            ),
         )
 
     cs = jax.jit(build_of(spec, state))(state.points)

@@ -139,8 +139,13 @@ def build_constraints_core(
     pairs: StretchingPairs,
     obstacles: Any = None,
     gamma: Float[Array, ""] | None = None,
+    stretched: Bool[Array, ""] | None = None,
 ) -> ConstraintSet:
-    """:func:`build_constraints` without its own ``jit``: the form the controllers trace."""
+    """:func:`build_constraints` without its own ``jit``: the form the controllers trace.
+
+    ``stretched``, where given, is ``gamma > gamma_s`` decided by the caller (the controller's
+    float32 screen, :func:`~dirigid_jax.geometry.stretch_exceeds_core`); ``gamma`` is then
+    not needed."""
     num_g = gripper_pos.shape[0]
     n = 6 * num_g
     dtype = points.dtype
@@ -154,15 +159,17 @@ def build_constraints_core(
     else:
         a = jnp.zeros((0, n), dtype=dtype)
         b = jnp.zeros((0,), dtype=dtype)
-    if gamma is None:
-        gamma = stretch_ratio_core(points, rest_distances)
+    if stretched is None:
+        if gamma is None:
+            gamma = stretch_ratio_core(points, rest_distances)
+        stretched = gamma > settings.gamma_s
     return ConstraintSet(
         radius=jnp.asarray(settings.radius, dtype=dtype),
         halfspace_normal=a,
         halfspace_offset=b,
         cone_gripper=pairs.gripper,
         cone_axis=stretching_avoidance_vectors(points, pairs).astype(dtype),
-        cone_active=gamma > settings.gamma_s,
+        cone_active=jnp.asarray(stretched),
         cone_cos=settings.s_s,
         num_grippers=num_g,
         bound=settings.velocity_bound,

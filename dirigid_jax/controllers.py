@@ -42,7 +42,13 @@ from dirigid_jax.constraints import (
     build_constraints_core,
     max_violation,
 )
-from dirigid_jax.geometry import StretchingPairs, check_pairs
+from dirigid_jax.geometry import (
+    StretchingPairs,
+    StretchScreen,
+    check_pairs,
+    stretch_exceeds_core,
+    stretch_screen,
+)
 from dirigid_jax.models import (
     DeformableObject,
     DiminishingRigidity,
@@ -73,6 +79,7 @@ __all__ = [
     "controller_objective",
     "loop_objective2",
     "new_control",
+    "screened_stretch",
     "stretching_correction",
 ]
 
@@ -102,6 +109,10 @@ class NewControllerSpec:
     settings: ConstraintSettings = static_field(default=ConstraintSettings())
     optimizer: OptimizerSettings = static_field(default=OptimizerSettings())
     backend: Backend = static_field(default=Backend.JAX)
+    # The float32 screen of obj's rest distances for Eq. 11's test (geometry.stretch_screen;
+    # NewController makes it for objects of 256 points or more). It must be that of ``obj``:
+    # a spec changed by hand with another object must drop it (None: the exact test alone).
+    stretch_screen: StretchScreen | None = None
 
 
 def controller_objective(
@@ -201,6 +212,20 @@ def _not_differentiable_jvp(primals: Any, tangents: Any) -> Any:
     )
 
 
+def screened_stretch(spec: NewControllerSpec, state: ObjectState) -> Array | None:
+    """Eq. 11's ``gamma > gamma_s`` through the spec's float32 screen where it has one and the
+    state is float64 (:func:`~dirigid_jax.geometry.stretch_exceeds_core`: the same answer);
+    None otherwise (the constraints then compute gamma exactly)."""
+    if spec.stretch_screen is None or state.points.dtype != jnp.float64:
+        return None
+    return stretch_exceeds_core(
+        state.points,
+        spec.obj.rest_distances.astype(jnp.float64),
+        spec.stretch_screen,
+        spec.settings.gamma_s,
+    )
+
+
 @jax.jit
 def new_control(
     spec: NewControllerSpec,
@@ -243,6 +268,7 @@ def new_control(
         spec.obj.rest_distances,
         spec.pairs,
         spec.gripper_obstacles,
+        stretched=screened_stretch(spec, state),
     )
 
     f2 = loop_objective2(spec, state, desired, weights, c.radius)
@@ -367,6 +393,7 @@ class NewController:
             settings=_settings("settings", settings, ConstraintSettings),
             optimizer=_settings("optimizer", optimizer, OptimizerSettings),
             backend=resolve(Backend, backend, "backend"),
+            stretch_screen=stretch_screen(obj.rest_distances),
         )
 
     @property

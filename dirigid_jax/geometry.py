@@ -23,8 +23,10 @@ from dirigid_jax._pytree import pytree_dataclass
 
 __all__ = [
     "HELD_DISTANCE",
+    "SCREEN_MIN_POINTS",
     "SOFT_STRETCH_TEMPERATURE",
     "GraspGeometry",
+    "StretchScreen",
     "StretchingPairs",
     "check_pairs",
     "cloth_edges",
@@ -38,8 +40,10 @@ __all__ = [
     "rope_rest_positions",
     "soft_stretch_ratio",
     "soft_stretch_ratio_core",
+    "stretch_exceeds_core",
     "stretch_ratio",
     "stretch_ratio_core",
+    "stretch_screen",
     "stretching_avoidance_vectors",
     "stretching_pairs",
 ]
@@ -342,6 +346,97 @@ def soft_stretch_ratio_core(
         return jnp.sum(jnp.where(ok, jnp.exp((ratio - top) / t), 0.0))
 
     return top + t * jnp.log(jnp.sum(jax.lax.map(block, blocks)))
+
+
+# Unit roundoff of float32 (2^-24).
+_U32 = 2.0**-24
+# Objects with fewer points keep the exact test alone: below one row block the screen saves
+# nothing (the rest matrix of a 256-point object is 0.5 MB).
+SCREEN_MIN_POINTS = 256
+
+
+@pytree_dataclass
+class StretchScreen:
+    """The squared rest distances in float32, for deciding Eq. 11's ``gamma > gamma_s`` from
+    half the memory (:func:`stretch_exceeds_core`); made from the object's float64 rest
+    distances by :func:`stretch_screen`, and only valid beside them."""
+
+    rest_squared: Float[Array, "P P"]  # float32
+    rest_squared_max: Float[Array, ""]  # float64, the largest entry before rounding
+
+
+def stretch_screen(rest_distances: Any) -> StretchScreen | None:
+    """A :class:`StretchScreen` of ``rest_distances`` (float64, symmetric), or None where the
+    screen does not apply (fewer than ``SCREEN_MIN_POINTS`` points, more than the triangle
+    loop's ``MAX_TRIANGLE_BLOCKS`` blocks of 256, float32 input, or a non-zero rest distance
+    below 1e-15 m, whose square float32 would flush to zero)."""
+    r = np.asarray(rest_distances)
+    num = r.shape[0]
+    if r.dtype != np.float64 or num < SCREEN_MIN_POINTS or -(-num // 256) > MAX_TRIANGLE_BLOCKS:
+        return None
+    nonzero = r[r > 0]
+    if nonzero.size and nonzero.min() < 1e-15:
+        return None
+    r2 = r * r
+    return StretchScreen(
+        rest_squared=jnp.asarray(r2.astype(np.float32)),
+        rest_squared_max=jnp.asarray(r2.max(), jnp.float64),
+    )
+
+
+def _screen_margin(
+    points: Float[Array, "P 3"], screen: StretchScreen, gamma_s: float, chunk: int = 256
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """``m``, the float32 maximum of ``|p_i - p_j|^2 - gamma_s^2 rest_ij^2`` over the pairs
+    i < j, and ``delta``, a bound on its rounding error: the exact maximum lies in
+    ``[m - delta, m + delta]``.
+
+    The bound, in units of u = 2^-24 and S = max_i |p_i|^2 (p centred in float64, so every
+    |p_i - p_j|^2 <= 4 S): rounding p to float32 moves a squared distance by at most 8 u S;
+    each |p_i|^2 and p_i . p_j of three products carries at most 3 u S (6 u S for the two
+    squares, 6 u S for twice the product); the two sums of terms up to 4 S add 4 u S each;
+    the rounding of rest^2 and gamma_s^2 to float32 and their product 3 u gamma_s^2 R
+    (R = max rest^2), and the final difference u (4 S + gamma_s^2 R): in all at most
+    ``30 u S + 4 u gamma_s^2 R``. ``delta`` is 64 u (4 S + gamma_s^2 R), over 8x that.
+    """
+    p64 = jnp.asarray(points) - jnp.mean(jnp.asarray(points), axis=0, keepdims=True)
+    p = p64.astype(jnp.float32)
+    sq = jnp.sum(p * p, axis=1)
+    g2 = float(gamma_s) ** 2
+    num = p.shape[0]
+    best = []
+    for a in range(0, num, chunk):
+        b = min(a + chunk, num)
+        d2 = sq[a:b, None] + sq[None, a:] - 2.0 * (p[a:b] @ p[a:].T)
+        r2 = screen.rest_squared[a:b, a:]
+        best.append(jnp.max(jnp.where(r2 > 0, d2 - np.float32(g2) * r2, -jnp.inf)))
+    m = jnp.max(jnp.stack(best)).astype(p64.dtype)
+    big = jnp.max(jnp.sum(p64 * p64, axis=1))
+    delta = 64.0 * _U32 * (4.0 * big + g2 * screen.rest_squared_max.astype(p64.dtype))
+    return m, delta
+
+
+def stretch_exceeds_core(
+    points: Float[Array, "P 3"],
+    rest_distances: Float[Array, "P P"],
+    screen: StretchScreen,
+    gamma_s: float,
+) -> Bool[Array, ""]:
+    """``stretch_ratio_core(points, rest_distances) > gamma_s``, the same answer from half the
+    memory where float32 decides it (pure, no checks; ``gamma_s`` static).
+
+    The float32 margin of :func:`_screen_margin` decides wherever it lies farther than its
+    rounding bound from zero; within it (a pair within about 1e-5 of ``gamma_s``'s ratio) the
+    exact float64 test runs instead, through ``lax.cond``. The cloth 30 x 50's test 1.0 ->
+    0.5 ms on the CPU (measured). Under ``vmap`` over states the condition is batched and both
+    run.
+    """
+    m, delta = _screen_margin(points, screen, gamma_s)
+    return jax.lax.cond(
+        jnp.abs(m) <= delta,
+        lambda: stretch_ratio_core(points, rest_distances) > gamma_s,
+        lambda: m > 0,
+    )
 
 
 _stretch_ratio_jit = jax.jit(stretch_ratio_core, static_argnames=("chunk",))

@@ -49,7 +49,7 @@ from dirigid_jax import _checks
 from dirigid_jax._math import cast_floats, safe_norm, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import build_constraints_core, max_violation
-from dirigid_jax.controllers import NewController, NewControllerSpec
+from dirigid_jax.controllers import NewController, NewControllerSpec, screened_stretch
 from dirigid_jax.geometry import soft_stretch_ratio_core
 from dirigid_jax.models import ObjectState, check_state, predict_velocities
 from dirigid_jax.obstacles import as_primitives, distance_and_normal
@@ -611,6 +611,7 @@ def plan(
         spec.obj.rest_distances,
         spec.pairs,
         cast_floats(spec.gripper_obstacles, dtype),
+        stretched=screened_stretch(spec, state),
     )
 
     pairs = (

@@ -36,7 +36,7 @@ from dirigid_jax import _checks
 from dirigid_jax._math import cast_floats, safe_norm
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import ConstraintSet, build_constraints_core, violations
-from dirigid_jax.controllers import NewControllerSpec
+from dirigid_jax.controllers import NewControllerSpec, screened_stretch
 from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state
 from dirigid_jax.obstacles import as_primitives, point_terms, project_given
 
@@ -183,6 +183,7 @@ def problem_core(
         obj.rest_distances,
         spec.pairs,
         cast_floats(spec.gripper_obstacles, dtype),
+        stretched=screened_stretch(spec, state),
     )
     prims = tuple(cast_floats(as_primitives(spec.obstacles), dtype))
     # u_i = sum_g rot_ig (R_g omega_g) x r_ig = sum_g rot_ig [-r_ig]_x R_g omega_g: linear in omega.

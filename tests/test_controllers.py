@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import cvxpy as cp
 import jax
 import jax.numpy as jnp
@@ -453,6 +455,43 @@ def test_clarabel_retries_a_numerical_stop_at_a_looser_tolerance():
         assert status == Status.SOLVED
         exact = np.asarray(project_ball_halfspace(jnp.asarray(x0), c).x)
         np.testing.assert_allclose(x, exact, atol=REFERENCE_TOL)
+
+
+def test_float32_stretch_screen_gives_the_same_commands():
+    rest_pos = dj.cloth_rest_positions(20, 20, 0.4, 0.4)
+    rest = dj.euclidean_rest_distances(rest_pos)
+    corners = rest_pos[[0, 19 * 20]]
+    grasp = dj.grasp_from_radius(rest_pos, corners, 0.025)
+    obj = dj.DeformableObject.create(rest, grasp)
+    pairs = dj.stretching_pairs(rest_pos, rest, grasp)
+    table = ob.Plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+    c = ctl.NewController(obj, pairs, obstacles=table, settings=ConstraintSettings(gamma_s=1.25))
+    assert c.spec.stretch_screen is not None
+    exact = dataclasses.replace(c.spec, stretch_screen=None)
+    rng = np.random.default_rng(4)
+    seen = set()
+    for scale in (0.9, 1.3, 1.5):
+        pts = rest_pos * np.array([scale, 1.0, 1.0]) + np.array([0.0, 0.0, 0.3])
+        pts = pts + 1e-4 * rng.standard_normal(pts.shape)
+        held = np.asarray(grasp)
+        pos = np.stack([pts[h].mean(axis=0) for h in held])
+        state = dj.ObjectState.create(pts, pos, np.stack([np.eye(3)] * 2))
+        d = jnp.asarray(0.05 * rng.standard_normal(pts.shape))
+        args = (state, d, jnp.ones(len(pts)), jnp.zeros(12))
+        q_s, info_s = ctl.new_control(c.spec, *args)
+        q_e, info_e = ctl.new_control(exact, *args)
+        np.testing.assert_array_equal(np.asarray(q_s), np.asarray(q_e))
+        assert bool(info_s.stretching_active) == bool(info_e.stretching_active)
+        seen.add(bool(info_s.stretching_active))
+    assert seen == {False, True}
+    # replace() with another object makes that object's screen.
+    other = dj.DeformableObject.create(rest * 1.1, grasp)
+    moved = c.replace(obj=other)
+    np.testing.assert_allclose(
+        np.asarray(moved.spec.stretch_screen.rest_squared),
+        (np.asarray(rest) * 1.1) ** 2,
+        rtol=1e-7,
+    )
 
 
 def test_infeasible_set_gives_status_and_zero_motion():

@@ -196,6 +196,58 @@ def test_stretch_ratio_matches_reference_and_chunks():
     assert np.abs(grads[0]).max() > 0
 
 
+def _cloth_400():
+    rest_pos = dj.cloth_rest_positions(20, 20, 0.4, 0.4)
+    return rest_pos, np.asarray(dj.euclidean_rest_distances(rest_pos))
+
+
+def test_stretch_screen_decides_as_the_exact_test_and_falls_back_near_the_threshold():
+    from dirigid_jax.geometry import (
+        _screen_margin,
+        stretch_exceeds_core,
+        stretch_ratio_core,
+        stretch_screen,
+    )
+
+    rest_pos, rest = _cloth_400()
+    screen = stretch_screen(rest)
+    assert screen is not None and screen.rest_squared.dtype == jnp.float32
+    rng = np.random.default_rng(5)
+    decided = fallback = 0
+    for scale in (0.9, 1.0, 1.2):
+        for offset in (0.0, 50.0):  # far from the origin: the centring keeps float32 exact enough
+            pts = rest_pos * np.array([scale, 1.0, 1.0]) + offset
+            pts = pts + 1e-4 * rng.standard_normal(pts.shape)
+            p, r = jnp.asarray(pts), jnp.asarray(rest)
+            gamma = float(stretch_ratio_core(p, r))
+            # The margin against a plain NumPy maximum over all pairs, in float64.
+            d2 = np.sum((pts[:, None] - pts[None]) ** 2, axis=-1)
+            for factor in (0.99, 1.0 - 1e-9, 1.0 + 1e-9, 1.01):
+                gamma_s = gamma * factor
+                m, delta = _screen_margin(p, screen, gamma_s)
+                exact = np.max(np.where(rest > 0, d2 - gamma_s**2 * rest**2, -np.inf))
+                assert abs(float(m) - exact) <= float(delta) / 8  # the bound holds, 8x over
+                got = bool(jax.jit(stretch_exceeds_core, static_argnums=3)(p, r, screen, gamma_s))
+                assert got == bool(gamma > gamma_s) == (factor < 1)
+                if abs(float(m)) <= float(delta):
+                    fallback += 1
+                else:
+                    decided += 1
+    assert decided >= 12 and fallback >= 12  # both ways of deciding ran
+
+
+def test_stretch_screen_only_where_it_applies():
+    from dirigid_jax.geometry import stretch_screen
+
+    _, rest = _cloth_400()
+    assert stretch_screen(rest) is not None
+    assert stretch_screen(rest[:255, :255]) is None  # below one row block
+    assert stretch_screen(rest.astype(np.float32)) is None
+    tiny = rest.copy()
+    tiny[0, 1] = tiny[1, 0] = 1e-16  # its square would flush to zero in float32
+    assert stretch_screen(tiny) is None
+
+
 # ---------------------------------------------------------------------------------------------
 # Gradients
 # ---------------------------------------------------------------------------------------------
