@@ -23,10 +23,10 @@ class Backend(enum.StrEnum):
     # gripper), else Dykstra's projections, Clarabel fallback through a host callback.
     JAX = "jax"
     CLARABEL = "clarabel"  # Clarabel's interior-point SOCP on the host, reached by a callback
-    # The closed form or Dykstra's projections, no host callback: NOT_CONVERGED (and the safe command) where
-    # "jax" would fall back to Clarabel; the compiled programs can then be stored by JAX's
-    # persistent compilation cache and serialized by jax.export, which programs with host
-    # callbacks cannot.
+    # The closed form or Dykstra's projections, no host callback: NOT_CONVERGED (and the safe
+    # command) where "jax" would fall back to Clarabel; the compiled programs can then be
+    # stored by JAX's persistent compilation cache and serialized by jax.export, which
+    # programs with host callbacks cannot.
     DYKSTRA = "dykstra"
 
 
