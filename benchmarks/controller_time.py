@@ -150,11 +150,9 @@ def profile(c, state, desired, q, info) -> dict:
     evaluation_args = (spec, state, d_j, w)
     parts = {
         "build_constraints": (_in_loop_seconds(build_of, state.points, spec, state), 1),
-        # Each line-search trial evaluates value and gradient in one pass (counted in both
-        # model_evals and gradient_evals); the value-only evaluations are the rest.
         "objective": (
             _in_loop_seconds(objective_of, x0, *evaluation_args),
-            int(info.model_evals) - int(info.gradient_evals),
+            int(info.model_evals),
         ),
         "value_and_gradient": (
             _in_loop_seconds(value_and_gradient_of, x0, *evaluation_args),

@@ -5,10 +5,7 @@ controller (one step's twist) and by the horizon controller (a whole plan):
 
 * the objective is given squared, ``f2(x) = e(x)^2`` (its gradient is finite where e = 0);
 * the search direction is the normalised negative gradient (exact ``jax.grad``, or the paper's
-  central differences for timing comparisons); with ``jax.grad`` every line-search trial
-  evaluates the objective and its gradient in one forward and backward pass, so the accepted
-  trial brings the next iteration's gradient with it (the same iterates as a separate gradient
-  at the start of each iteration, with one pass fewer per iteration);
+  central differences for timing comparisons);
 * the line search starts at ``step0`` and shrinks by ``shrink`` up to ``max_backtracks`` times
   until e decreases; a trial point outside C is replaced by its nearest point of C;
 * the loop stops when the relative decrease falls below ``rel_tol``, at a fixed point of the
@@ -97,7 +94,6 @@ class PGState:
 
     x: Float[Array, " n"]
     f: Float[Array, ""]  # e(x) (not squared)
-    g: Float[Array, " n"]  # the gradient of e(x)^2 at x (autodiff; zeros with central differences)
     iteration: Int[Array, ""]
     done: Bool[Array, ""]
     model_evals: Int[Array, ""]
@@ -117,7 +113,6 @@ class LineSearch:
     fixed: Bool[Array, ""]  # a trial projected back onto the current iterate
     x: Float[Array, " n"]  # the accepted point (the current iterate until one is)
     f: Float[Array, ""]  # e at x
-    g: Float[Array, " n"]  # the gradient of e^2 at x (autodiff)
     evals: Int[Array, ""]
     projections: Int[Array, ""]
     fallback: Bool[Array, ""]
@@ -137,15 +132,6 @@ def _e(f2: Objective, x: Array) -> Array:
     return jnp.sqrt(jnp.maximum(f2(x), 0.0))
 
 
-def _e_and_gradient(f2: Objective, x: Array, autodiff: bool) -> tuple[Array, Array]:
-    """e(x) and, with autodiff, the gradient of e(x)^2 from the same forward pass (zeros
-    otherwise: central differences are taken where the direction is needed)."""
-    if not autodiff:
-        return _e(f2, x), jnp.zeros_like(x)
-    v, g = jax.value_and_grad(f2)(x)
-    return jnp.sqrt(jnp.maximum(v, 0.0)), g
-
-
 def _ok(status: Array) -> Array:
     return (status == Status.SOLVED) | (status == Status.FALLBACK)
 
@@ -156,11 +142,9 @@ def pg_init(
     project: Projector,
     feasible: Feasible,
     zero_start: bool = True,
-    autodiff: bool = False,
 ) -> PGState:
     """Start at ``x_init`` moved into C; with ``zero_start`` keep 0 instead when it is feasible
-    and no worse (so the result never has a larger e than e(0) when 0 lies in C). With
-    ``autodiff`` the start's gradient is evaluated with its objective (one pass)."""
+    and no worse (so the result never has a larger e than e(0) when 0 lies in C)."""
     dtype = x_init.dtype
     inside = feasible(x_init)
     solved = jnp.asarray(Status.SOLVED, jnp.int32)
@@ -168,32 +152,34 @@ def pg_init(
     evals: Any = 1
     if zero_start:
         zero = jnp.zeros_like(x_init)
-        e_zero, g_zero = _e_and_gradient(f2, zero, autodiff)
+        e_zero = _e(f2, zero)
         # The common start at 0 (a zero warm start, feasible): e(x0) is e(0), not evaluated again.
         at_zero = jnp.all(x0 == 0)
-        f0, g0 = jax.lax.cond(
-            at_zero, lambda x: (e_zero, g_zero), lambda x: _e_and_gradient(f2, x, autodiff), x0
-        )
+        f0 = jax.lax.cond(at_zero, lambda x: e_zero, lambda x: _e(f2, x), x0)
         use_zero = feasible(zero) & (e_zero <= f0)
         x0 = jnp.where(use_zero, zero, x0)
         f0 = jnp.where(use_zero, e_zero, f0)
-        g0 = jnp.where(use_zero, g_zero, g0)
         st0 = jnp.where(use_zero, solved, st0)
         evals = jnp.where(at_zero, 1, 2)
     else:
-        f0, g0 = _e_and_gradient(f2, x0, autodiff)
+        f0 = _e(f2, x0)
     return PGState(
         x=x0.astype(dtype),
         f=f0,
-        g=g0.astype(dtype),
         iteration=jnp.asarray(0, jnp.int32),
         done=~_ok(st0),
         model_evals=jnp.asarray(evals, jnp.int32),
-        gradient_evals=jnp.asarray(evals if autodiff else 0, jnp.int32),
+        gradient_evals=jnp.asarray(0, jnp.int32),
         projections=(~inside).astype(jnp.int32),
         fallback=st0 == Status.FALLBACK,
         status=st0.astype(jnp.int32),
     )
+
+
+def _gradient(f2: Objective, x: Array, opt: OptimizerSettings) -> tuple[Array, int, int]:
+    if opt.gradient is Gradient.CENTRAL:
+        return central_gradient(f2, x, opt.fd_step), 2 * x.shape[0], 0
+    return jax.grad(f2)(x), 0, 1
 
 
 def pg_step(
@@ -204,17 +190,9 @@ def pg_step(
     step0: Any,
     opt: OptimizerSettings,
 ) -> PGState:
-    """One outer iteration: gradient, then a backtracking line search with projections.
-
-    With autodiff the gradient at ``s.x`` is ``s.g``, evaluated where that point was (the start,
-    or the accepted trial of the iteration before); with central differences it is taken here.
-    """
+    """One outer iteration: gradient, then a backtracking line search with projections."""
     x, fx = s.x, s.f
-    autodiff = opt.gradient is Gradient.AUTODIFF
-    if autodiff:
-        g, fd_evals = s.g, 0
-    else:
-        g, fd_evals = central_gradient(f2, x, opt.fd_step), 2 * x.shape[0]
+    g, fd_evals, g_evals = _gradient(f2, x, opt)
     d = -safe_normalize(g)
     step0 = jnp.asarray(step0, x.dtype)
     fixed_tol = opt.fixed_point_tol * step0
@@ -229,7 +207,7 @@ def pg_step(
             inside, lambda y: (y, jnp.asarray(Status.SOLVED, jnp.int32)), project, trial
         )
         good = _ok(st)
-        f_try, g_try = _e_and_gradient(f2, proj, autodiff)
+        f_try = _e(f2, proj)
         accepted = good & (f_try < fx)
         # The projection returned (almost) the current iterate: x is a fixed point of the
         # projected step in this direction; smaller steps project there too.
@@ -242,7 +220,6 @@ def pg_step(
             fixed=fixed,
             x=jnp.where(take, proj, t.x),
             f=jnp.where(take, f_try, t.f),
-            g=jnp.where(take, g_try.astype(t.g.dtype), t.g),
             evals=t.evals + 1,
             projections=t.projections + (~inside).astype(jnp.int32),
             fallback=t.fallback | (st == Status.FALLBACK),
@@ -257,7 +234,6 @@ def pg_step(
         fixed=no,
         x=x,
         f=fx,
-        g=g,
         evals=zero,
         projections=zero,
         fallback=no,
@@ -268,11 +244,10 @@ def pg_step(
     return PGState(
         x=t.x,
         f=t.f,
-        g=t.g,
         iteration=s.iteration + 1,
         done=done,
         model_evals=s.model_evals + t.evals + fd_evals,
-        gradient_evals=s.gradient_evals + (t.evals if autodiff else 0),
+        gradient_evals=s.gradient_evals + g_evals,
         projections=s.projections + t.projections,
         fallback=s.fallback | t.fallback,
         status=s.status,
@@ -289,7 +264,7 @@ def projected_gradient(
     zero_start: bool = True,
 ) -> PGState:
     """Minimise ``sqrt(f2)`` over C from ``x_init`` (pure; jit it). Returns the final state."""
-    s0 = pg_init(f2, x_init, project, feasible, zero_start, opt.gradient is Gradient.AUTODIFF)
+    s0 = pg_init(f2, x_init, project, feasible, zero_start)
 
     def cond(s: PGState) -> Array:
         return (s.iteration < opt.max_iterations) & ~s.done

@@ -39,11 +39,8 @@ class ControlInfo:
     """What one call of the new controller did. ``status`` holds a :class:`Status`."""
 
     iterations: Int[Array, ""]  # outer projected-gradient iterations
-    # objective evaluations (start, line-search trials, numerical gradient, the final e(0))
-    model_evals: Int[Array, ""]
-    # autodiff gradients, each from the forward pass of one of those evaluations and a backward
-    # pass (the start's and every line-search trial's)
-    gradient_evals: Int[Array, ""]
+    model_evals: Int[Array, ""]  # objective evaluations (line search + numerical gradient)
+    gradient_evals: Int[Array, ""]  # autodiff gradient evaluations (one forward + backward each)
     projections: Int[Array, ""]  # trial steps that left C and were projected back
     objective_start: Float[Array, ""]  # e(0), m/s (weighted)
     objective_end: Float[Array, ""]  # e at the returned command
