@@ -19,6 +19,7 @@ from dirigid_jax.constraints import ConstraintSet, ConstraintSettings
 from dirigid_jax.constraints import max_violation as _max_violation
 from dirigid_jax.optimize import central_gradient
 from dirigid_jax.projection import (
+    FEASIBILITY_TOL,
     ClarabelProjector,
     project,
     project_ball_halfspace,
@@ -492,6 +493,76 @@ def test_float32_stretch_screen_gives_the_same_commands():
         (np.asarray(rest) * 1.1) ** 2,
         rtol=1e-7,
     )
+
+
+def _reference_projected_gradient(f2, x0, c, step0, opt):
+    """The documented loop written plainly (from 0, or its projection where 0 lies outside C):
+    a fresh gradient at every iterate (jax.grad), trials
+    x + t d (t = step0 shrink^k), each infeasible trial replaced by its projection, the first
+    that lowers e accepted; stop on no decrease, a fixed point, rel_tol or the cap."""
+    grad = jax.jit(jax.grad(f2))
+    e = jax.jit(lambda x: jnp.sqrt(jnp.maximum(f2(x), 0.0)))
+    x = np.asarray(x0, float)
+    if float(max_violation(jnp.asarray(x), c)) > FEASIBILITY_TOL:
+        x = np.asarray(project(x, c, backend="jax").x)  # the start moved into C
+    fx = float(e(x))
+    its = 0
+    for _ in range(opt.max_iterations):
+        g = np.asarray(grad(x))
+        d = -g / np.linalg.norm(g)
+        accepted = False
+        step = step0
+        for _ in range(opt.max_backtracks + 1):
+            trial = x + step * d
+            if float(max_violation(jnp.asarray(trial), c)) > FEASIBILITY_TOL:
+                trial = np.asarray(project(trial, c, backend="jax").x)
+            if np.linalg.norm(trial - x) <= opt.fixed_point_tol * step0:
+                break
+            f_try = float(e(trial))
+            if f_try < fx:
+                accepted = True
+                break
+            step *= opt.shrink
+        its += 1
+        if not accepted:
+            break
+        rel = (fx - f_try) / fx
+        x, fx = trial, f_try
+        if rel < opt.rel_tol:
+            break
+    return x, fx, its
+
+
+def test_projected_gradient_equals_the_plain_loop():
+    # The jitted while-loops of optimize.py against the documented algorithm written plainly.
+    from dirigid_jax.optimize import OptimizerSettings, projected_gradient
+
+    rng = np.random.default_rng(11)
+    opt = OptimizerSettings(max_iterations=30)
+    for seed in range(4):
+        c = _random_set(np.random.default_rng(seed), cones=bool(seed % 2))
+        a = jnp.asarray(rng.standard_normal((20, 12)))
+        b = jnp.asarray(rng.standard_normal(20))
+
+        def f2(x, a=a, b=b):
+            r = a @ x - b
+            return jnp.sum(r * r) + 0.3 * jnp.sum(jnp.sin(3.0 * x) ** 2)
+
+        def proj(x, c=c):
+            res = project_in_jit(x, c, "jax")
+            return res.x, res.status
+
+        def feasible(x, c=c):
+            return _max_violation(x, c) <= FEASIBILITY_TOL
+
+        step0 = float(c.radius) / 2.0
+        run = jax.jit(projected_gradient, static_argnums=(0, 2, 3, 5))
+        got = run(f2, jnp.zeros(12), proj, feasible, step0, opt)
+        x_ref, f_ref, its = _reference_projected_gradient(f2, np.zeros(12), c, step0, opt)
+        assert int(got.iteration) == its >= 3
+        assert int(got.gradient_evals) == its  # one gradient per iteration
+        np.testing.assert_allclose(np.asarray(got.x), x_ref, rtol=0, atol=1e-12)
+        assert abs(float(got.f) - f_ref) <= 1e-12
 
 
 def test_infeasible_set_gives_status_and_zero_motion():
