@@ -220,7 +220,7 @@ def screened_stretch(spec: NewControllerSpec, state: ObjectState) -> Array | Non
         return None
     return stretch_exceeds_core(
         state.points,
-        spec.obj.rest_distances.astype(jnp.float64),
+        spec.obj.rest_distances,  # float64: the screen exists only beside float64 rest distances
         spec.stretch_screen,
         spec.settings.gamma_s,
     )

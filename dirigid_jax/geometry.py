@@ -279,6 +279,17 @@ def _row_blocks(num: int, chunk: int) -> Int[Array, "B C"]:
     return jnp.pad(jnp.arange(num), (0, pad), constant_values=-1).reshape(-1, chunk)
 
 
+def _triangle_squares(p: Array, sq: Array, chunk: int) -> list[tuple[int, int, Array]]:
+    """``(a, b, |p_i - p_j|^2)`` for each row block [a, b) against the columns from a on: every
+    pair of a symmetric matrix once, through static slices (``p`` centred, ``sq = |p|^2``)."""
+    num = p.shape[0]
+    out = []
+    for a in range(0, num, chunk):
+        b = min(a + chunk, num)
+        out.append((a, b, sq[a:b, None] + sq[None, a:] - 2.0 * (p[a:b] @ p[a:].T)))
+    return out
+
+
 def stretch_ratio_core(
     points: Float[Array, "P 3"], rest_distances: Float[Array, "P P"], chunk: int = 256
 ) -> Float[Array, ""]:
@@ -309,12 +320,10 @@ def stretch_ratio_core(
         # rows: at P = 1500, 0.61x (float32) and 0.78x (float64) the time of the full-row loop
         # below, 0.19x / 0.26x with the gradient; the same value, the gradient the same to
         # rounding (benchmarks/stretch_ratio.py).
-        best = []
-        for a in range(0, num, c):
-            b = min(a + c, num)
-            d2 = sq[a:b, None] + sq[None, a:] - 2.0 * (p[a:b] @ p[a:].T)
-            r = rest[a:b, a:]
-            best.append(squared_ratio(d2, r, r > 0))
+        best = [
+            squared_ratio(d2, rest[a:b, a:], rest[a:b, a:] > 0)
+            for a, b, d2 in _triangle_squares(p, sq, c)
+        ]
         return safe_sqrt(jnp.max(jnp.stack(best)))
 
     def block(idx: Int[Array, " C"]) -> Float[Array, ""]:
@@ -399,19 +408,16 @@ def _screen_margin(
     (R = max rest^2), and the final difference u (4 S + gamma_s^2 R): in all at most
     ``30 u S + 4 u gamma_s^2 R``. ``delta`` is 64 u (4 S + gamma_s^2 R), over 8x that.
     """
-    p64 = jnp.asarray(points) - jnp.mean(jnp.asarray(points), axis=0, keepdims=True)
+    p64, sq64 = _centred(points)
     p = p64.astype(jnp.float32)
     sq = jnp.sum(p * p, axis=1)
     g2 = float(gamma_s) ** 2
-    num = p.shape[0]
     best = []
-    for a in range(0, num, chunk):
-        b = min(a + chunk, num)
-        d2 = sq[a:b, None] + sq[None, a:] - 2.0 * (p[a:b] @ p[a:].T)
+    for a, b, d2 in _triangle_squares(p, sq, chunk):
         r2 = screen.rest_squared[a:b, a:]
         best.append(jnp.max(jnp.where(r2 > 0, d2 - np.float32(g2) * r2, -jnp.inf)))
     m = jnp.max(jnp.stack(best)).astype(p64.dtype)
-    big = jnp.max(jnp.sum(p64 * p64, axis=1))
+    big = jnp.max(sq64)
     delta = 64.0 * _U32 * (4.0 * big + g2 * screen.rest_squared_max.astype(p64.dtype))
     return m, delta
 

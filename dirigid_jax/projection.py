@@ -136,6 +136,33 @@ def _problem(
     return amat, bb, -x0, cones
 
 
+def _clarabel_settings(tol: float, max_iter: int) -> Any:
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    s.presolve_enable = False
+    s.input_sparse_dropzeros = False
+    s.tol_gap_abs = tol
+    s.tol_gap_rel = tol
+    s.tol_feas = tol
+    s.max_iter = max_iter
+    # Measured on random projections: with the default regularisation (1e-8) and kt-ratio
+    # tolerance the solution was up to 5e-6 off the exact projection (Dykstra fixed points);
+    # these settings bring the worst case to about 5e-7.
+    s.tol_ktratio = 1e-12
+    s.static_regularization_constant = 1e-12
+    s.iterative_refinement_reltol = 1e-15
+    s.iterative_refinement_abstol = 1e-15
+    return s
+
+
+def _fresh_solver(settings: Any, x0: np.ndarray, *problem: Any) -> Any:
+    """A new Clarabel solver for the projection of ``x0``; ``problem`` as :func:`_problem`'s
+    arguments after ``x0``."""
+    amat, bb, q, cones = _problem(x0, *problem)
+    p = scipy.sparse.identity(x0.shape[0], format="csc")
+    return clarabel.DefaultSolver(p, q, amat, bb, cones, settings)
+
+
 class ClarabelProjector:
     """Persistent Clarabel solvers, one per cone structure, updated in place between calls."""
 
@@ -144,39 +171,12 @@ class ClarabelProjector:
         self.polish = polish
         self._solvers: dict[tuple[int, ...], tuple[Any, tuple[Any, ...]]] = {}
         self._lock = threading.Lock()
-        self._settings = clarabel.DefaultSettings()
-        self._settings.verbose = False
-        self._settings.presolve_enable = False
-        self._settings.input_sparse_dropzeros = False
-        self._settings.tol_gap_abs = tol
-        self._settings.tol_gap_rel = tol
-        self._settings.tol_feas = tol
-        self._settings.max_iter = max_iter
-        # Measured on random projections: with the default regularisation (1e-8) and
-        # kt-ratio tolerance the solution was up to 5e-6 off the exact projection (Dykstra fixed
-        # points); these settings bring the worst case to about 5e-7.
-        self._settings.tol_ktratio = 1e-12
-        self._settings.static_regularization_constant = 1e-12
-        self._settings.iterative_refinement_reltol = 1e-15
-        self._settings.iterative_refinement_abstol = 1e-15
+        self._settings = _clarabel_settings(tol, max_iter)
         # At 1e-14 Clarabel stops with NumericalError or InsufficientProgress on a few
         # projections (13 of 400 random ball-and-half-space sets, measured); the same problem at
         # 1e-10 is solved ("AlmostSolved" in all 13): such a solve is retried once at that
         # tolerance by a fresh solver, then polished.
-        self._retry_settings = clarabel.DefaultSettings()
-        for name in (
-            "verbose",
-            "presolve_enable",
-            "input_sparse_dropzeros",
-            "max_iter",
-            "tol_ktratio",
-            "static_regularization_constant",
-            "iterative_refinement_reltol",
-            "iterative_refinement_abstol",
-        ):
-            setattr(self._retry_settings, name, getattr(self._settings, name))
-        for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
-            setattr(self._retry_settings, name, max(tol, RETRY_TOL))
+        self._retry_settings = _clarabel_settings(max(tol, RETRY_TOL), max_iter)
         self.solves = 0
         self.retries = 0
 
@@ -215,6 +215,7 @@ class ClarabelProjector:
             return np.zeros(n), int(Status.INFEASIBLE), 0
         key = (n, a.shape[0], bool(per_gripper), *map(int, cg))
         raw = (float(radius), a, b, cu, float(cone_cos))
+        problem = (float(radius), a, b, cg, cu, float(cone_cos), bool(per_gripper))
         with self._lock:
             cached = self._solvers.get(key)
             if cached is not None and _same(cached[1], raw):
@@ -224,21 +225,13 @@ class ClarabelProjector:
             else:
                 # New constraints: a fresh solver. Updating A and b in place (Clarabel 0.11)
                 # converged to solutions 1e-6 off the true projection; updating q alone did not.
-                amat, bb, q, cones = _problem(
-                    x0, float(radius), a, b, cg, cu, float(cone_cos), bool(per_gripper)
-                )
-                p = scipy.sparse.identity(n, format="csc")
-                solver = clarabel.DefaultSolver(p, q, amat, bb, cones, self._settings)
+                solver = _fresh_solver(self._settings, x0, *problem)
                 self._solvers[key] = (solver, (raw[0], a.copy(), b.copy(), cu.copy(), raw[4]))
             sol = solver.solve()
             self.solves += 1
             retried = str(sol.status) in ("NumericalError", "InsufficientProgress")
             if retried:
-                amat, bb, q, cones = _problem(
-                    x0, float(radius), a, b, cg, cu, float(cone_cos), bool(per_gripper)
-                )
-                p = scipy.sparse.identity(n, format="csc")
-                sol = clarabel.DefaultSolver(p, q, amat, bb, cones, self._retry_settings).solve()
+                sol = _fresh_solver(self._retry_settings, x0, *problem).solve()
                 self.retries += 1
         status = str(sol.status)
         x = np.asarray(sol.x, dtype=float)
@@ -518,18 +511,17 @@ def project_ball_halfspace(x0: Float[Array, " n"], c: ConstraintSet) -> Projecti
     num_b = c.num_balls
     r = c.radius.astype(dtype)
     y = x0.reshape(num_b, -1)
-    ny = safe_norm(y)[:, None]
-    p_ball = jnp.where(ny > r, y * (r / jnp.where(ny > 0, ny, 1.0)), y)
+    p_ball = _proj_balls(x0, r, c).reshape(y.shape)
     if c.halfspace_normal.shape[0]:
         k = y.shape[1]
         a = c.halfspace_normal.astype(dtype).reshape(num_b, num_b, k)[
             jnp.arange(num_b), jnp.arange(num_b)
         ]  # each row's own block: (B, k)
         b = c.halfspace_offset.astype(dtype)[:, None]
+        p_half = jax.vmap(_proj_halfspace)(y, a, b[:, 0])
         aa = jnp.sum(a * a, axis=1, keepdims=True)
         aa_safe = jnp.where(aa > 0, aa, 1.0)
         ay = jnp.sum(a * y, axis=1, keepdims=True)
-        p_half = jnp.where((ay > b) & (aa > 0), y - (ay - b) / aa_safe * a, y)
         half_in_ball = safe_norm(p_half)[:, None] <= r
         ball_in_half = (jnp.sum(a * p_ball, axis=1, keepdims=True) <= b) | (aa == 0)
         centre = b / aa_safe * a

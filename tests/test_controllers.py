@@ -360,16 +360,9 @@ def test_closed_form_projection_at_its_singular_points():
     a[0, 2] = -1.0  # gripper 0: a table below, v_z >= -b
     base = _random_set(np.random.default_rng(0), cones=False)
 
-    def with_rows(rows, offsets):
-        return ConstraintSet(
-            radius=jnp.asarray(0.2),
-            halfspace_normal=jnp.asarray(rows),
-            halfspace_offset=jnp.asarray(offsets),
-            cone_gripper=base.cone_gripper,
-            cone_axis=base.cone_axis,
-            cone_active=jnp.asarray(False),
-            cone_cos=0.4,
-            num_grippers=2,
+    def with_rows(rows, offsets):  # base: radius 0.2, cones off
+        return dataclasses.replace(
+            base, halfspace_normal=jnp.asarray(rows), halfspace_offset=jnp.asarray(offsets)
         )
 
     cases = [
@@ -397,15 +390,8 @@ def test_separable_is_decided_by_the_shapes_the_rows_and_the_cones():
     assert separable(joint) is False  # one ball over both grippers: known at trace time
     a = np.zeros((2, 12))
     a[0, 0], a[1, 0] = 1.0, -1.0  # both rows on gripper 0
-    shared = ConstraintSet(
-        radius=c.radius,
-        halfspace_normal=jnp.asarray(a),
-        halfspace_offset=jnp.asarray([0.1, 0.1]),
-        cone_gripper=c.cone_gripper,
-        cone_axis=c.cone_axis,
-        cone_active=jnp.asarray(False),
-        cone_cos=0.4,
-        num_grippers=2,
+    shared = dataclasses.replace(
+        c, halfspace_normal=jnp.asarray(a), halfspace_offset=jnp.asarray([0.1, 0.1])
     )
     assert not bool(separable(shared))
     res = project(np.ones(12), shared, backend="jax")  # Dykstra's sweeps answer instead
