@@ -231,8 +231,8 @@ def new_control(
     spec: NewControllerSpec,
     state: ObjectState,
     desired: Float[Array, "P 3"],
-    weights: Float[Array, " P"],
-    warm_start: Float[Array, " n"],
+    weights: Float[Array, " P"] | None = None,
+    warm_start: Float[Array, " n"] | None = None,
 ) -> tuple[Float[Array, "G 6"], ControlInfo]:
     """One call of the paper's controller (pure; jit and vmap it; not differentiable).
 
@@ -240,9 +240,9 @@ def new_control(
         spec: object, pairs, parameters, obstacles and settings.
         state: current points and gripper poses.
         desired: (P, 3) desired point velocities (m/s).
-        weights: (P,) non-negative weights.
-        warm_start: (6G,) starting twist (zeros for the paper's start at qdot = 0); used only
-            if it is no worse than 0.
+        weights: (P,) non-negative weights; None means ones (made inside the program).
+        warm_start: (6G,) starting twist; None means zeros, the paper's start at qdot = 0
+            (made inside the program); used only if it is no worse than 0.
 
     Returns:
         The command (G, 6) and a :class:`~dirigid_jax.results.ControlInfo`. An empty feasible
@@ -261,6 +261,13 @@ def new_control(
         gripper_obstacles=cast_floats(spec.gripper_obstacles, dtype),
     )
     desired, weights, x_init = cast_floats((desired, weights, warm_start), dtype)
+    # None (the wrapper's defaults): made in the program, so that the validated call makes and
+    # transfers no host arrays for them. The barrier keeps XLA from folding the constants into
+    # the objective, so the program computes bit for bit what it computes for passed arrays.
+    if weights is None:
+        weights = jax.lax.optimization_barrier(jnp.ones(state.points.shape[0], dtype))
+    if x_init is None:
+        x_init = jax.lax.optimization_barrier(jnp.zeros(6 * state.gripper_pos.shape[0], dtype))
     c = build_constraints_core(
         spec.settings,
         state.points,
@@ -302,12 +309,15 @@ def new_control(
     return x.reshape(-1, 6), info
 
 
-def _motion(obj: DeformableObject, desired: Any, weights: Any) -> tuple[Any, Any]:
-    """Validate desired velocities (P, 3) and weights (P,), without eager JAX operations."""
+def _motion(
+    obj: DeformableObject, desired: Any, weights: Any, ones: bool = True
+) -> tuple[Any, Any]:
+    """Validate desired velocities (P, 3) and weights (P,), without eager JAX operations;
+    weights None become ones (or stay None with ``ones=False``, for a callee that makes them)."""
     dims: dict[str, Any] = {"P": obj.rest_distances.shape[0], "@sources": {"P": "the object"}}
     pd = _checks.array("desired_velocity", desired, ("P", 3), dims, convert=False)
     if weights is None:
-        return pd, np.ones(dims["P"], dtype=np.dtype(pd.dtype))
+        return pd, (np.ones(dims["P"], dtype=np.dtype(pd.dtype)) if ones else None)
     w = _checks.array("weights", weights, ("P",), dims, convert=False)
     if not isinstance(w, jax.core.Tracer) and np.any(np.asarray(w) < 0):
         raise ValueError("weights: expected non-negative per-point weights")
@@ -482,12 +492,10 @@ class NewController:
             warm_start: (G, 6) or (6G,) starting twist (e.g. the previous command).
         """
         check_state(self.obj, state)
-        pd, w = _motion(self.obj, desired_velocity, weights)
-        num_g = self.obj.grasp.shape[0]
-        if warm_start is None:
-            x0 = np.zeros(6 * num_g, dtype=np.dtype(pd.dtype))
-        else:
-            x0 = _as_twist("warm_start", warm_start, num_g)
+        pd, w = _motion(self.obj, desired_velocity, weights, ones=False)
+        x0 = None
+        if warm_start is not None:
+            x0 = _as_twist("warm_start", warm_start, self.obj.grasp.shape[0])
         return new_control(self._spec, state, pd, w, x0)
 
 

@@ -664,6 +664,44 @@ def test_warm_start_and_numerical_variant_agree():
     )
 
 
+def test_default_weights_and_warm_start_are_ones_and_zeros_made_in_the_program():
+    # new_control(weights=None, warm_start=None), which the wrapper passes for its defaults,
+    # computes the commands of passed ones and zeros bit for bit (the stretched states open the
+    # cones, the lifted ones the Eq. 9 gate), in both dtypes, also under vmap over states.
+    rng = np.random.default_rng(11)
+    spec = CONTROLLERS["jax"].spec
+    states = []
+    for stretch, lift in ((1.0, 0.2), (1.3, 0.2), (1.0, -0.006)):
+        state = _state(rng, stretch, lift)
+        states.append(state)
+        desired = jnp.asarray(_desired(rng))
+        for dtype in (jnp.float64, jnp.float32):
+            st_d = dataclasses.replace(
+                state,
+                **{
+                    f: getattr(state, f).astype(dtype)
+                    for f in ("points", "gripper_pos", "gripper_rot")
+                },
+            )
+            d = desired.astype(dtype)
+            q0, i0 = ctl.new_control(spec, st_d, d, jnp.ones(P, dtype), jnp.zeros(12, dtype))
+            q1, i1 = ctl.new_control(spec, st_d, d)
+            np.testing.assert_array_equal(np.asarray(q1), np.asarray(q0))
+            assert int(i1.iterations) == int(i0.iterations)
+            assert int(i1.status) == int(i0.status)
+            np.testing.assert_array_equal(
+                np.asarray(i1.objective_end), np.asarray(i0.objective_end)
+            )
+            q2, _ = CONTROLLERS["jax"](st_d, np.asarray(d))  # the wrapper's defaults
+            np.testing.assert_array_equal(np.asarray(q2), np.asarray(q0))
+    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    d = jnp.asarray(np.stack([_desired(rng) for _ in states]))
+    qb, _ = jax.vmap(lambda s, dd: ctl.new_control(spec, s, dd))(batch, d)
+    for k, state in enumerate(states):
+        qk, _ = ctl.new_control(spec, state, d[k], jnp.ones(P), jnp.zeros(12))
+        np.testing.assert_allclose(np.asarray(qb[k]), np.asarray(qk), atol=1e-12)
+
+
 def test_benchmark_controller_equals_damped_least_squares():
     rng = np.random.default_rng(11)
     pts = REST_POS * np.array([0.9, 1.0, 1.0])
