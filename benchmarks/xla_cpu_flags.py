@@ -1,10 +1,12 @@
-"""XLA's CPU options side by side: compile and run time, XLA's defaults against two alternatives.
+"""XLA's CPU options side by side: compile and run time, XLA's defaults against alternatives.
 
-XLA's defaults; ``--xla_cpu_use_fusion_emitters=false`` (XLA's classic fusion emitters); and
+XLA's defaults; ``--xla_cpu_use_fusion_emitters=false`` (XLA's classic fusion emitters);
 ``--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED`` (XLA's scheduler that orders
-the operations for memory instead of for running independent ones concurrently), in one run.
+the operations for memory instead of for running independent ones concurrently); and
+``--xla_cpu_experimental_ynn_fusion_type=`` (no YNNPACK library fusions: XLA's own loops for
+the reductions and dots that it would otherwise hand to YNNPACK), in one run.
 
-    python benchmarks/xla_cpu_flags.py --out FILE.json [--quick] [--rounds 2]
+    python benchmarks/xla_cpu_flags.py --out FILE.json [--quick] [--rounds 2] [--configs ...]
 
 XLA reads its flags once per process, so every configuration runs in a child process of its own
 (this script with ``--child``), and the configurations alternate (A B, B A, ...) over ``rounds``
@@ -44,6 +46,7 @@ CONFIGS = {
     "default": "",
     "classic_emitters": "--xla_cpu_use_fusion_emitters=false",
     "memory_scheduler": "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED",
+    "no_ynn_fusions": "--xla_cpu_experimental_ynn_fusion_type=",
 }
 SCENES = ("rope-matching-zig-path", "cloth-covering-two-cylinders")
 
@@ -148,6 +151,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="output JSON")
     ap.add_argument("--quick", action="store_true", help="one round, the rope scene only")
     ap.add_argument("--rounds", type=int, default=2, help="alternating rounds (default 2)")
+    ap.add_argument(
+        "--configs",
+        nargs="+",
+        choices=list(CONFIGS),
+        default=list(CONFIGS),
+        metavar="NAME",
+        help=f"the configurations to run (default: all of {', '.join(CONFIGS)}; "
+        "'default' is always included)",
+    )
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--scenes", nargs="+", default=list(SCENES), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -160,13 +172,14 @@ def main(argv: list[str] | None = None) -> int:
 
     rounds = 1 if args.quick else args.rounds
     scenes = SCENES[:1] if args.quick else SCENES
-    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in CONFIGS}
-    order = list(CONFIGS)
+    configs = {k: v for k, v in CONFIGS.items() if k == "default" or k in args.configs}
+    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in configs}
+    order = list(configs)
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             for label in order if r % 2 == 0 else order[::-1]:
                 path = os.path.join(tmp, f"{label}-{r}.json")
-                flags = f"{os.environ.get('XLA_FLAGS', '')} {CONFIGS[label]}".strip()
+                flags = f"{os.environ.get('XLA_FLAGS', '')} {configs[label]}".strip()
                 env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
                 cmd = [sys.executable, __file__, "--child", "--out", path, "--scenes", *scenes]
                 subprocess.run(cmd, env=env, check=True)
@@ -182,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
             for k in medians["default"]
             if medians["default"][k] > 0
         }
-        for label in CONFIGS
+        for label in configs
         if label != "default"
     }
     for label, rs in ratios.items():
@@ -190,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{k}: {label} / default = {v:.2f}")
     payload = {
         "machine": _timing.machine(),
-        "configs": CONFIGS,
+        "configs": configs,
         "rounds": rounds,
         "runs": runs,
         "medians": medians,

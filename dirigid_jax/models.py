@@ -385,7 +385,7 @@ def reach_bound(
 def _checked(fn: Any, host_flag: bool) -> Any:
     """For JAX-array twists off the host (a GPU's): the finiteness check rides along in the same
     compiled call (no extra dispatch, one scalar back). NumPy twists, and JAX twists on the CPU,
-    are checked with NumPy before the call (see :func:`_run_checked`).
+    are checked with NumPy while the call runs (see :func:`_run_checked`).
 
     With ``host_flag`` the program writes the flag into host memory itself
     (``jax.memory.Space.Host``), so reading it waits for the program and for no separate
@@ -452,25 +452,29 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
     """Call the jitted core, raising ``ValueError`` for a non-finite concrete twist.
 
     NumPy twists, and JAX twists that lie whole on a CPU device (so in host memory), are checked
-    on the host before the call: NumPy reads a CPU array in place, which costs less than a second
-    output of the compiled call and its read-back (``benchmarks/predict_overhead.py``:
-    ``validated`` against ``flag_host``). A concrete JAX twist elsewhere (a GPU) is checked
-    inside the same compiled call. Inside an outer ``jit``/``vmap`` the check steps aside.
+    on the host: NumPy reads a CPU array in place, which costs less than a second output of the
+    compiled call and its read-back (``benchmarks/predict_overhead.py``: ``validated`` against
+    ``flag_host``). The call is dispatched first and the twist checked while it runs (JAX
+    dispatches asynchronously); a non-finite twist raises before anything is returned, and its
+    result is dropped. A concrete JAX twist elsewhere (a GPU) is checked inside the same
+    compiled call. Inside an outer ``jit``/``vmap`` the check steps aside.
     """
     params, obj, state, *rest = args
     if isinstance(t, np.ndarray):
+        out = plain(params, obj, state, t, *rest)
         if not np.isfinite(t).all():
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
-        return plain(params, obj, state, t, *rest)
+        return out
     if isinstance(t, jax.core.Tracer):
         return plain(params, obj, state, t, *rest)
     platform, on_host = _placement(t)
     if on_host:
         # A CPU array already lies in host memory: NumPy reads it in place (~2-4 us for a twist),
         # cheaper than a second output of the compiled call and its read-back.
+        out = plain(params, obj, state, t, *rest)
         if not _all_finite(np.asarray(t)):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
-        return plain(params, obj, state, t, *rest)
+        return out
     host_flag = _host_flag_works(platform)
     out, ok = checked[host_flag](params, obj, state, t, *rest)
     if isinstance(ok, jax.core.Tracer):

@@ -60,7 +60,7 @@ def test_directional_jacobian_rejects(rope, over, match):
 @pytest.mark.parametrize("path", ["in_place", "host_flag", "read"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
-    """A JAX-array twist on the CPU is read in place by NumPy before the call (the default here);
+    """A JAX-array twist on the CPU is read in place by NumPy while the call runs (the default here);
     off the host (forced below, as on a GPU) it is checked inside the compiled call and its flag
     read back (written into host memory by the program, or -- where a platform cannot -- read
     back as an ordinary array). Every path: NaN or inf raises for predict and batch_predict, a
