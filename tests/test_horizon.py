@@ -293,8 +293,9 @@ def test_horizon_controller_bad_input():
 
 def test_horizon_controller_call_is_the_plan_at_its_state():
     """The controller's one compiled call (host arrays in, key folded inside) gives exactly
-    what :func:`horizon.plan` gives at the state in the plan's precision, for host and JAX
-    inputs, call after call (the warm start carried over)."""
+    what :func:`horizon.plan` gives at the state in the plan's precision, compiled with the same
+    options (on the CPU :data:`horizon.CPU_COMPILE_OPTIONS`), for host and JAX inputs, call
+    after call (the warm start carried over)."""
     rng = np.random.default_rng(7)
     ctrl, state = _rope(rng)
     task = _rope_task(ctrl, state, [3, 6, 9], [0.0, 0.05, 0.02], "test-horizon-call")
@@ -310,12 +311,14 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
         gripper_rot=jnp.asarray(state.gripper_rot, jnp.float32),
     )
     warm = jnp.zeros((2, 2, 6), jnp.float32)
+    assert jax.default_backend() == "cpu" and not hz._CPU_OPTIONS_REJECTED
+    plan = jax.jit(hz.plan, static_argnames=("settings",), compiler_options=hz.CPU_COMPILE_OPTIONS)
     for k in range(2):
         cmd, info = h(host_state)
         cmd_jax, _ = h_jax(state)
         tc = hz.make_task_cost(task, f32.points, s.candidates, s.temperature)
         key = jax.random.fold_in(jax.random.PRNGKey(3), k)
-        ref_cmd, ref_plan, ref_info = hz.plan(ctrl.spec, s, tc, f32, warm, key)
+        ref_cmd, ref_plan, ref_info = plan(ctrl.spec, s, tc, f32, warm, key)
         np.testing.assert_array_equal(cmd, cmd_jax)
         np.testing.assert_array_equal(
             cmd, hz._within_speed_bound(np.asarray(ref_cmd, float), ctrl.spec.settings)
@@ -325,6 +328,35 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
         assert info["objective_end"] == float(ref_info.cost_end)
         assert h.last_info is not None and float(h.last_info.cost_end) == info["objective_end"]
         warm = jnp.asarray(ref_plan, jnp.float32)
+
+
+def test_horizon_controller_falls_back_where_the_cpu_compile_option_is_unknown(monkeypatch):
+    """A jaxlib that rejects :data:`horizon.CPU_COMPILE_OPTIONS` gets the default compile (once
+    detected, always), and the same plan as the default compile gives; other errors are raised."""
+    rng = np.random.default_rng(8)
+    ctrl, state = _rope(rng)
+    s = hz.HorizonSettings(horizon=2, substeps=1, iterations=2, num_samples=2)
+    desired = 0.05 * rng.standard_normal(np.asarray(state.points).shape)
+    unknown = jax.jit(
+        hz._replan_impl,
+        static_argnames=("settings",),
+        compiler_options={"xla_cpu_no_such_option_for_this_test": ""},
+    )
+    monkeypatch.setattr(hz, "_replan_cpu", unknown)
+    monkeypatch.setattr(hz, "_CPU_OPTIONS_REJECTED", [])
+    cmd, _ = hz.HorizonController(ctrl, None, s, seed=1)(state, desired)
+    assert hz._CPU_OPTIONS_REJECTED == [True]
+    monkeypatch.setattr(hz, "_CPU_OPTIONS_REJECTED", [True])  # the default compile from here
+    ref, _ = hz.HorizonController(ctrl, None, s, seed=1)(state, desired)
+    np.testing.assert_array_equal(cmd, ref)
+
+    def broken(*args):  # type: ignore[no-untyped-def]
+        raise ValueError("something else")
+
+    monkeypatch.setattr(hz, "_replan_cpu", broken)
+    monkeypatch.setattr(hz, "_CPU_OPTIONS_REJECTED", [])
+    with pytest.raises(ValueError, match="something else"):
+        hz.HorizonController(ctrl, None, s, seed=1)(state, desired)
 
 
 def test_task_candidates_are_the_task_costs_candidates_and_check_their_count():
