@@ -756,7 +756,8 @@ class HorizonController:
     the desired velocities passed to each call, :func:`tracking_cost`). Each call
     builds the :class:`TaskCost` at the current points, replans (warm start: the previous plan,
     shifted by one plan step every ``substeps`` calls) and returns the command with a dict for
-    the log; ``last_info`` keeps the last call's :class:`HorizonInfo` (host values).
+    the log; ``last_info`` keeps the last call's :class:`HorizonInfo` (host values). On the CPU
+    backend the replanning call is compiled with :data:`CPU_COMPILE_OPTIONS`.
     """
 
     def __init__(
