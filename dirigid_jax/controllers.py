@@ -32,6 +32,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from dirigid_jax import _checks
+from dirigid_jax._compile import CPU_COMPILE_OPTIONS, call_with_cpu_options
 from dirigid_jax._math import cast_floats, safe_norm, safe_normalize, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import (
@@ -226,32 +227,16 @@ def screened_stretch(spec: NewControllerSpec, state: ObjectState) -> Array | Non
     )
 
 
-@jax.jit
-def new_control(
+def _new_control_core(
     spec: NewControllerSpec,
     state: ObjectState,
-    desired: Float[Array, "P 3"],
-    weights: Float[Array, " P"] | None = None,
-    warm_start: Float[Array, " n"] | None = None,
-) -> tuple[Float[Array, "G 6"], ControlInfo]:
-    """One call of the paper's controller (pure; jit and vmap it; not differentiable).
-
-    Args:
-        spec: object, pairs, parameters, obstacles and settings.
-        state: current points and gripper poses.
-        desired: (P, 3) desired point velocities (m/s).
-        weights: (P,) non-negative weights; None means ones (made inside the program).
-        warm_start: (6G,) starting twist; None means zeros, the paper's start at qdot = 0
-            (made inside the program); used only if it is no worse than 0.
-
-    Returns:
-        The command (G, 6) and a :class:`~dirigid_jax.results.ControlInfo`. An empty feasible
-        set gives status ``INFEASIBLE`` and zero motion.
-
-    Jitted, so one compiled program also when called outside ``jit`` (eagerly, its loops over
-    fresh closures were traced and compiled again on every call: ~6.5 s per call for a 39-point
-    rope); under a caller's ``jit`` or ``vmap`` it is inlined.
-    """
+    desired: Any,
+    weights: Any,
+    warm_start: Any,
+    stretched: Any = None,
+) -> tuple[Array, ControlInfo]:
+    """:func:`new_control`'s body; ``stretched`` (optional) is Eq. 11's ``gamma > gamma_s``
+    decided beforehand (by :func:`screened_stretch`, in a program of its own)."""
     state, desired, weights = _not_differentiable((state, desired, weights))
     dtype = state.points.dtype
     spec = dataclasses.replace(
@@ -275,7 +260,7 @@ def new_control(
         spec.obj.rest_distances,
         spec.pairs,
         spec.gripper_obstacles,
-        stretched=screened_stretch(spec, state),
+        stretched=screened_stretch(spec, state) if stretched is None else stretched,
     )
 
     f2 = loop_objective2(spec, state, desired, weights, c.radius)
@@ -307,6 +292,59 @@ def new_control(
         max_violation=max_violation(x, c),
     )
     return x.reshape(-1, 6), info
+
+
+@jax.jit
+def new_control(
+    spec: NewControllerSpec,
+    state: ObjectState,
+    desired: Float[Array, "P 3"],
+    weights: Float[Array, " P"] | None = None,
+    warm_start: Float[Array, " n"] | None = None,
+) -> tuple[Float[Array, "G 6"], ControlInfo]:
+    """One call of the paper's controller (pure; jit and vmap it; not differentiable).
+
+    Args:
+        spec: object, pairs, parameters, obstacles and settings.
+        state: current points and gripper poses.
+        desired: (P, 3) desired point velocities (m/s).
+        weights: (P,) non-negative weights; None means ones (made inside the program).
+        warm_start: (6G,) starting twist; None means zeros, the paper's start at qdot = 0
+            (made inside the program); used only if it is no worse than 0.
+
+    Returns:
+        The command (G, 6) and a :class:`~dirigid_jax.results.ControlInfo`. An empty feasible
+        set gives status ``INFEASIBLE`` and zero motion.
+
+    Jitted, so one compiled program also when called outside ``jit`` (eagerly, its loops over
+    fresh closures were traced and compiled again on every call: ~6.5 s per call for a 39-point
+    rope); under a caller's ``jit`` or ``vmap`` it is inlined.
+    """
+    return _new_control_core(spec, state, desired, weights, warm_start)
+
+
+# The CPU split for large objects (NewController's validated call): Eq. 11's float32 screen in a
+# program of its own (a large reduction, fast through XLA's YNNPACK fusions) and the rest of the
+# call in a program compiled without them (:mod:`dirigid_jax._compile`: its many small
+# reductions are faster as XLA's own fused loops). Cloth 30 x 50: 0.73x / 0.76x the one-program
+# call (slack / stretched, alternated in one process); cloth 20 x 20 0.98-1.14x and the rope
+# 0.93-1.02x, hence only from SPLIT_MIN_POINTS points on. The commands differ from the one
+# program's in the last bits only (reduction order).
+SPLIT_MIN_POINTS = 1000
+_screen_jit = jax.jit(screened_stretch)
+_new_control_cpu = jax.jit(_new_control_core, compiler_options=CPU_COMPILE_OPTIONS)
+_new_control_default = jax.jit(_new_control_core)
+
+
+def _split_applies(spec: NewControllerSpec, state: ObjectState) -> bool:
+    p = state.points
+    return (
+        spec.stretch_screen is not None
+        and p.shape[0] >= SPLIT_MIN_POINTS
+        and p.dtype == np.float64
+        and not isinstance(p, jax.core.Tracer)
+        and jax.default_backend() == "cpu"
+    )
 
 
 def _motion(
@@ -496,6 +534,11 @@ class NewController:
         x0 = None
         if warm_start is not None:
             x0 = _as_twist("warm_start", warm_start, self.obj.grasp.shape[0])
+        if _split_applies(self._spec, state):
+            stretched = _screen_jit(self._spec, state)
+            return call_with_cpu_options(
+                _new_control_cpu, _new_control_default, self._spec, state, pd, w, x0, stretched
+            )
         return new_control(self._spec, state, pd, w, x0)
 
 

@@ -46,6 +46,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from dirigid_jax import _checks
+from dirigid_jax._compile import CPU_COMPILE_OPTIONS, call_with_cpu_options
 from dirigid_jax._math import cast_floats, safe_norm, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import build_constraints_core, max_violation
@@ -721,30 +722,12 @@ def _replan_impl(
 _replan = jax.jit(_replan_impl, static_argnames=("settings",))
 
 
-# On the CPU, XLA hands reductions and dots to YNNPACK library fusions by default; for the
-# replanning call (rollouts and their gradients) its own fused loops are faster: 0.84x per call
-# on the rope zig path, 0.82x on the two-cylinder cloth (alternated in one process; and
-# ``benchmarks/xla_cpu_flags.py``'s ``no_ynn_fusions``). A compile option of this one program,
-# not a process flag; where a jaxlib does not know the option, the default compile is used.
-CPU_COMPILE_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+# On the CPU the replanning call (rollouts and their gradients) is compiled without YNNPACK
+# fusions (:mod:`dirigid_jax._compile`): 0.84x per call on the rope zig path, 0.82x on the
+# two-cylinder cloth (alternated in one process).
 _replan_cpu = jax.jit(
     _replan_impl, static_argnames=("settings",), compiler_options=CPU_COMPILE_OPTIONS
 )
-_CPU_OPTIONS_REJECTED: list[bool] = []  # set once if this jaxlib rejects the option
-
-
-def _run_replan(*args: Any) -> Any:
-    """:func:`_replan` with :data:`CPU_COMPILE_OPTIONS` on the CPU backend (the default compile
-    elsewhere, and where the option is rejected)."""
-    if jax.default_backend() != "cpu" or _CPU_OPTIONS_REJECTED:
-        return _replan(*args)
-    try:
-        return _replan_cpu(*args)
-    except Exception as e:  # only an unknown option falls back; anything else is raised
-        if "No such compile option" not in str(e):
-            raise
-        _CPU_OPTIONS_REJECTED.append(True)
-        return _replan(*args)
 
 
 class HorizonController:
@@ -825,7 +808,9 @@ class HorizonController:
         else:
             tc = self._task_cost(points)  # candidates searched in the plan's precision
         warm = _as_input(self._plan, dt)
-        out = _run_replan(spec, s, tc, points, pos, rot, warm, self._key, self._calls)
+        out = call_with_cpu_options(
+            _replan_cpu, _replan, spec, s, tc, points, pos, rot, warm, self._key, self._calls
+        )
         # One device-to-host transfer for the command, the plan and the info's scalars (on a
         # GPU each separate read is a synchronisation of its own).
         cmd, new_plan, host = jax.device_get(out)

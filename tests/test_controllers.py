@@ -702,6 +702,55 @@ def test_default_weights_and_warm_start_are_ones_and_zeros_made_in_the_program()
         np.testing.assert_allclose(np.asarray(qb[k]), np.asarray(qk), atol=1e-12)
 
 
+def test_cpu_split_of_large_objects_gives_the_one_program_commands(monkeypatch):
+    # NewController's CPU split (the screen in a program of its own, the rest compiled without
+    # YNNPACK fusions) from SPLIT_MIN_POINTS points on, lowered here to this 400-point cloth:
+    # the commands of new_control's one program to rounding, the same iterations and statuses,
+    # slack and stretched; not taken in float32, under a caller's jit or below the threshold.
+    from dirigid_jax import _compile
+
+    rest_pos = dj.cloth_rest_positions(20, 20, 0.4, 0.4)
+    rest = dj.euclidean_rest_distances(rest_pos)
+    grasp = dj.grasp_from_radius(rest_pos, rest_pos[[0, 19 * 20]], 0.025)
+    obj = dj.DeformableObject.create(rest, grasp)
+    pairs = dj.stretching_pairs(rest_pos, rest, grasp)
+    table = ob.Plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+    c = ctl.NewController(obj, pairs, obstacles=table, settings=ConstraintSettings(gamma_s=1.25))
+    rng = np.random.default_rng(5)
+    held = np.asarray(grasp)
+    states = []
+    for scale in (0.9, 1.5):
+        pts = rest_pos * np.array([scale, 1.0, 1.0]) + np.array([0.0, 0.0, 0.3])
+        pts = pts + 1e-4 * rng.standard_normal(pts.shape)
+        pos = np.stack([pts[h].mean(axis=0) for h in held])
+        states.append(dj.ObjectState.create(pts, pos, np.stack([np.eye(3)] * 2)))
+    assert not ctl._split_applies(c.spec, states[0])  # 400 < SPLIT_MIN_POINTS
+    monkeypatch.setattr(ctl, "SPLIT_MIN_POINTS", 256)
+    cones = set()
+    for state in states:
+        assert ctl._split_applies(c.spec, state)
+        d = 0.05 * rng.standard_normal(np.asarray(state.points).shape)
+        q, info = c(state, d)
+        q0, info0 = ctl.new_control(c.spec, state, jnp.asarray(d))
+        np.testing.assert_allclose(np.asarray(q), np.asarray(q0), rtol=0, atol=1e-13)
+        assert int(info.iterations) == int(info0.iterations)
+        assert int(info.status) == int(info0.status)
+        cones.add(bool(info.stretching_active))
+    assert cones == {False, True}
+    f32 = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), states[0])
+    assert not ctl._split_applies(c.spec, f32)
+    assert not jax.jit(lambda s: jnp.asarray(ctl._split_applies(c.spec, s)))(states[0])  # traced
+    # A jaxlib that rejects the compile option gets the default compile of the same program.
+    unknown = jax.jit(ctl._new_control_core, compiler_options={"xla_cpu_no_such_option_x": ""})
+    monkeypatch.setattr(ctl, "_new_control_cpu", unknown)
+    monkeypatch.setattr(_compile, "_REJECTED", [])
+    d = 0.05 * rng.standard_normal(np.asarray(states[0].points).shape)
+    q, _ = c(states[0], d)
+    assert _compile._REJECTED == [True]
+    q0, _ = ctl.new_control(c.spec, states[0], jnp.asarray(d))
+    np.testing.assert_allclose(np.asarray(q), np.asarray(q0), rtol=0, atol=1e-13)
+
+
 def test_benchmark_controller_equals_damped_least_squares():
     rng = np.random.default_rng(11)
     pts = REST_POS * np.array([0.9, 1.0, 1.0])

@@ -12,6 +12,7 @@ from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
 import dirigid_jax as dj
+from dirigid_jax import _compile
 from dirigid_jax import horizon as hz
 from dirigid_jax import obstacles as ob
 from dirigid_jax.constraints import ConstraintSettings, build_constraints, max_violation
@@ -311,7 +312,7 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
         gripper_rot=jnp.asarray(state.gripper_rot, jnp.float32),
     )
     warm = jnp.zeros((2, 2, 6), jnp.float32)
-    assert jax.default_backend() == "cpu" and not hz._CPU_OPTIONS_REJECTED
+    assert jax.default_backend() == "cpu" and not _compile._REJECTED
     plan = jax.jit(hz.plan, static_argnames=("settings",), compiler_options=hz.CPU_COMPILE_OPTIONS)
     for k in range(2):
         cmd, info = h(host_state)
@@ -343,10 +344,10 @@ def test_horizon_controller_falls_back_where_the_cpu_compile_option_is_unknown(m
         compiler_options={"xla_cpu_no_such_option_for_this_test": ""},
     )
     monkeypatch.setattr(hz, "_replan_cpu", unknown)
-    monkeypatch.setattr(hz, "_CPU_OPTIONS_REJECTED", [])
+    monkeypatch.setattr(_compile, "_REJECTED", [])
     cmd, _ = hz.HorizonController(ctrl, None, s, seed=1)(state, desired)
-    assert hz._CPU_OPTIONS_REJECTED == [True]
-    monkeypatch.setattr(hz, "_CPU_OPTIONS_REJECTED", [True])  # the default compile from here
+    assert _compile._REJECTED == [True]
+    monkeypatch.setattr(_compile, "_REJECTED", [True])  # the default compile from here
     ref, _ = hz.HorizonController(ctrl, None, s, seed=1)(state, desired)
     np.testing.assert_array_equal(cmd, ref)
 
@@ -354,7 +355,7 @@ def test_horizon_controller_falls_back_where_the_cpu_compile_option_is_unknown(m
         raise ValueError("something else")
 
     monkeypatch.setattr(hz, "_replan_cpu", broken)
-    monkeypatch.setattr(hz, "_CPU_OPTIONS_REJECTED", [])
+    monkeypatch.setattr(_compile, "_REJECTED", [])
     with pytest.raises(ValueError, match="something else"):
         hz.HorizonController(ctrl, None, s, seed=1)(state, desired)
 

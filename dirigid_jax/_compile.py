@@ -1,0 +1,35 @@
+"""Per-program XLA compile options on the CPU, with a fallback where a jaxlib rejects them.
+
+XLA's CPU compiler hands reductions and dots to YNNPACK library fusions by default, whose inputs
+must be materialised. For the programs that loop over many small evaluations (the horizon
+controller's rollouts and their gradients, the new controller's search on large objects) XLA's
+own fused loops are faster (``benchmarks/xla_cpu_flags.py``, ``docs/library.md``). The option is
+given to those programs' ``jax.jit`` (``compiler_options``), never set as a process flag; the
+library sets no XLA flag.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+
+__all__ = ["CPU_COMPILE_OPTIONS", "call_with_cpu_options"]
+
+CPU_COMPILE_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+_REJECTED: list[bool] = []  # set once if this jaxlib rejects the option
+
+
+def call_with_cpu_options(with_options: Any, default: Any, *args: Any) -> Any:
+    """``with_options(*args)`` (the program jitted with :data:`CPU_COMPILE_OPTIONS`) on the CPU
+    backend, ``default(*args)`` elsewhere and where a jaxlib rejects the option ("No such
+    compile option": detected once, then always the default); any other error is raised."""
+    if jax.default_backend() != "cpu" or _REJECTED:
+        return default(*args)
+    try:
+        return with_options(*args)
+    except Exception as e:  # only an unknown option falls back
+        if "No such compile option" not in str(e):
+            raise
+        _REJECTED.append(True)
+        return default(*args)
