@@ -16,7 +16,8 @@ start of the task scenes:
 * the horizon controller's replanning call (:class:`~dirigid_jax.horizon.HorizonController`,
   default settings): the first call (tracing and compiling included) and the median of 10 more
   (since stop 35 that call is compiled without YNNPACK fusions on the CPU in every setting, by
-  its own compile option, ``horizon.CPU_COMPILE_OPTIONS``);
+  its own compile option, ``dirigid_jax._compile.CPU_COMPILE_OPTIONS``; since then the new
+  controller on objects of 1 000 points or more runs its search so too);
 * the new controller in the closed loop (:func:`~dirigid_jax.loop.paper_controller`): likewise;
 * batched scoring (:func:`dirigid_jax.scoring.score`, rope 39 with a table below it, float32,
   2^16 candidates in chunks of 8192): candidates per second;

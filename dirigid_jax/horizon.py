@@ -740,7 +740,7 @@ class HorizonController:
     builds the :class:`TaskCost` at the current points, replans (warm start: the previous plan,
     shifted by one plan step every ``substeps`` calls) and returns the command with a dict for
     the log; ``last_info`` keeps the last call's :class:`HorizonInfo` (host values). On the CPU
-    backend the replanning call is compiled with :data:`CPU_COMPILE_OPTIONS`.
+    backend the replanning call is compiled with ``dirigid_jax._compile.CPU_COMPILE_OPTIONS``.
     """
 
     def __init__(

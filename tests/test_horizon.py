@@ -295,7 +295,7 @@ def test_horizon_controller_bad_input():
 def test_horizon_controller_call_is_the_plan_at_its_state():
     """The controller's one compiled call (host arrays in, key folded inside) gives exactly
     what :func:`horizon.plan` gives at the state in the plan's precision, compiled with the same
-    options (on the CPU :data:`horizon.CPU_COMPILE_OPTIONS`), for host and JAX inputs, call
+    options (on the CPU ``_compile.CPU_COMPILE_OPTIONS``), for host and JAX inputs, call
     after call (the warm start carried over)."""
     rng = np.random.default_rng(7)
     ctrl, state = _rope(rng)
@@ -332,7 +332,7 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
 
 
 def test_horizon_controller_falls_back_where_the_cpu_compile_option_is_unknown(monkeypatch):
-    """A jaxlib that rejects :data:`horizon.CPU_COMPILE_OPTIONS` gets the default compile (once
+    """A jaxlib that rejects ``_compile.CPU_COMPILE_OPTIONS`` gets the default compile (once
     detected, always), and the same plan as the default compile gives; other errors are raised."""
     rng = np.random.default_rng(8)
     ctrl, state = _rope(rng)
