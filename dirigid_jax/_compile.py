@@ -14,17 +14,24 @@ from typing import Any
 
 import jax
 
-__all__ = ["CPU_COMPILE_OPTIONS", "call_with_cpu_options"]
+__all__ = ["CPU_COMPILE_OPTIONS", "call_with_cpu_options", "cpu_options_apply"]
 
 CPU_COMPILE_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 _REJECTED: list[bool] = []  # set once if this jaxlib rejects the option
 
 
+def cpu_options_apply() -> bool:
+    """Whether :data:`CPU_COMPILE_OPTIONS` are used: on the CPU backend, unless this jaxlib has
+    rejected them."""
+    return jax.default_backend() == "cpu" and not _REJECTED
+
+
 def call_with_cpu_options(with_options: Any, default: Any, *args: Any) -> Any:
-    """``with_options(*args)`` (the program jitted with :data:`CPU_COMPILE_OPTIONS`) on the CPU
-    backend, ``default(*args)`` elsewhere and where a jaxlib rejects the option ("No such
-    compile option": detected once, then always the default); any other error is raised."""
-    if jax.default_backend() != "cpu" or _REJECTED:
+    """``with_options(*args)`` (the program jitted with :data:`CPU_COMPILE_OPTIONS`) where
+    :func:`cpu_options_apply`, ``default(*args)`` elsewhere and where a jaxlib rejects the
+    option ("No such compile option": detected once, then always the default); any other error
+    is raised."""
+    if not cpu_options_apply():
         return default(*args)
     try:
         return with_options(*args)

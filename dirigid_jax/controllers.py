@@ -32,7 +32,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from dirigid_jax import _checks
-from dirigid_jax._compile import CPU_COMPILE_OPTIONS, call_with_cpu_options
+from dirigid_jax._compile import CPU_COMPILE_OPTIONS, call_with_cpu_options, cpu_options_apply
 from dirigid_jax._math import cast_floats, safe_norm, safe_normalize, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import (
@@ -343,7 +343,7 @@ def _split_applies(spec: NewControllerSpec, state: ObjectState) -> bool:
         and p.shape[0] >= SPLIT_MIN_POINTS
         and p.dtype == np.float64
         and not isinstance(p, jax.core.Tracer)
-        and jax.default_backend() == "cpu"
+        and cpu_options_apply()  # two programs only where the second gets the options
     )
 
 
