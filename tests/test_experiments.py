@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,6 +88,9 @@ def check_tasks(d, names):
         for kind in ("new", "benchmark", "horizon", "sampling-sim"):
             assert isinstance(r[kind]["done"], bool) and np.isfinite(r[kind]["final_error"])
             assert set(r[kind]["files"]) >= {"start", "end"}
+            # File names beside the JSON (not absolute paths: the record survives a move).
+            for f in r[kind]["files"].values():
+                assert f == Path(f).name and (d / f).is_file(), f
             log = load_log(d / f"{name}-{kind}.npz")
             # The speed bound dq_max / dt = 0.2 on every command: on the per-gripper 6-vector,
             # except for the benchmark, whose clamp is the authors' weighted SE(3) norm (rotation
@@ -220,7 +224,6 @@ def test_report_written_elsewhere_links_its_images(tmp_path):
     """A report written outside the results folder (into a folder it creates) links the images
     there by relative paths with ``..``."""
     import re
-    from pathlib import Path
 
     results = Path(__file__).resolve().parent.parent / "benchmarks" / "results" / "paper"
     target = write_report(results, tmp_path / "sub" / "R.md")

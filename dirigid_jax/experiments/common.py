@@ -161,14 +161,16 @@ class FrameGrabber:
         return self.rec.frames[-1]
 
     def save(self, out: Output, suffix: str) -> dict[str, str]:
+        """Write the start and end images and the MP4; their file names (in ``out``'s
+        directory, beside the JSON that records them, so the record survives moving it)."""
         files = {}
         if self.rec.frames:
-            files["start"] = str(
-                self.render.save_png(self.first(), out.path(f"{suffix}-start.png"))
-            )
-            files["end"] = str(self.render.save_png(self.last(), out.path(f"{suffix}-end.png")))
+            files["start"] = self.render.save_png(
+                self.first(), out.path(f"{suffix}-start.png")
+            ).name
+            files["end"] = self.render.save_png(self.last(), out.path(f"{suffix}-end.png")).name
             mp4 = self.render.save_mp4(self.rec.frames, out.path(f"{suffix}.mp4"), fps=20)
             if mp4 is not None:
-                files["video"] = str(mp4)
+                files["video"] = mp4.name
         self.rec.close()
         return files
