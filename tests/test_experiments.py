@@ -85,7 +85,7 @@ def check_stretching(d, names):
 def check_tasks(d, names):
     for name in names:
         r = _json(d, name)
-        for kind in ("new", "benchmark", "horizon", "sampling-sim"):
+        for kind in ("new", "benchmark", "horizon", "sampling-sim", "sampling-sim-long"):
             assert isinstance(r[kind]["done"], bool) and np.isfinite(r[kind]["final_error"])
             assert set(r[kind]["files"]) >= {"start", "end"}
             # File names beside the JSON (not absolute paths: the record survives a move).
@@ -104,10 +104,20 @@ def check_tasks(d, names):
         f = r["error_floor"]
         assert f["max_extent"] >= f["start_extent"] > 0
         assert 0 <= f["at_max_extent"] <= f["at_start_extent"] <= r["new"]["initial_error"]
-        assert r["sampling-sim"]["rollouts_per_call"] >= 2
-        assert r["sampling-sim"]["budget_ms"] == pytest.approx(
-            r["horizon"]["controller"]["ms_per_call_median"]
+        for kind in ("sampling-sim", "sampling-sim-long"):
+            assert r[kind]["rollouts_per_call"] >= 2
+            assert r[kind]["budget_ms"] == pytest.approx(
+                r["horizon"]["controller"]["ms_per_call_median"]
+            )
+        # Equal compute: rollouts shortened to fit two in the budget by the timed step (at least
+        # one step); the long variant keeps its 20-step rollouts.
+        fit = r["sampling-sim"]
+        assert fit["step_ms"] > 0 and 1 <= fit["rollout_steps"] <= 20
+        assert fit["rollout_steps"] <= max(
+            int((fit["budget_ms"] / 2 - fit["cost_ms"]) / fit["step_ms"]), 1
         )
+        assert r["sampling-sim-long"]["rollout_steps"] == 20
+        assert r["sampling-sim-long"]["step_ms"] is None
         assert r["horizon"]["settings"]["horizon"] >= 1
 
 

@@ -521,3 +521,55 @@ def test_mjx_capsule_rope_matches_c_mujoco():
     np.testing.assert_allclose(np.asarray(dx.qpos), d.qpos, atol=1e-4)
     nodes = mjx_rope.node_positions(m, d)
     assert nodes.shape == (6, 3)
+
+
+def test_fitted_rollout_keeps_whole_knots_or_one_short_knot():
+    from dirigid_jax.sim.predictive import fitted_rollout
+
+    assert fitted_rollout(4, 5, 40) == (4, 5)  # room for more: the configured rollout
+    assert fitted_rollout(4, 5, 20) == (4, 5)
+    assert fitted_rollout(4, 5, 14) == (2, 5)
+    assert fitted_rollout(4, 5, 3) == (1, 3)
+    assert fitted_rollout(4, 5, 0) == (1, 1)  # at least one control step
+    assert fitted_rollout(4, 5, -7) == (1, 1)
+
+
+@pytest.mark.parametrize("fit", [False, True], ids=["default", "fit_budget"])
+def test_sim_sampling_restores_the_scene_and_fits_its_rollouts_to_the_budget(fit):
+    """A call leaves the scene bit-exactly where it was; with ``fit_budget`` the rollouts are
+    the longest of whole knots (or one short knot) of which two, each with its cost, fit in the
+    budget by the timed control step; without it they stay as configured."""
+    from dirigid_jax.experiments.paper_tasks import paper_task
+    from dirigid_jax.sim.predictive import (
+        SimSamplingController,
+        SimSamplingSettings,
+        fitted_rollout,
+    )
+
+    s = _fresh("rope-matching-zig-path")
+    task = paper_task(s)
+    budget = 12.0
+    c = SimSamplingController(s, task, SimSamplingSettings(budget_ms=budget, fit_budget=fit))
+    before = s.save_state()
+    obs0 = s.observe()
+    for _ in range(3):
+        cmd, info = c(None, obs=obs0)
+        after = s.save_state()
+        assert set(after) == set(before)
+        for k in before:
+            a, b = after[k], before[k]
+            for x, y in zip(*((v if isinstance(v, tuple) else (v,)) for v in (a, b)), strict=True):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=k)
+        assert cmd.shape == (2, 6) and np.all(np.linalg.norm(cmd, axis=1) <= c.radius + 1e-12)
+        assert (
+            info["iterations"] >= 2 and info["model_evals"] == info["iterations"] * c.rollout_steps
+        )
+    if fit:
+        assert c.step_ms > 0 and c.cost_ms >= 0
+        steps = int((budget / 2 - c.cost_ms) / c.step_ms)
+        assert (c.knots, c.substeps) == fitted_rollout(4, 5, steps)
+        assert c.rollout_steps <= max(steps, 1)
+    else:
+        assert (c.knots, c.substeps, c.step_ms) == (4, 5, None)
+    with pytest.raises(ValueError, match="fit_budget"):
+        SimSamplingSettings(fit_budget="yes")

@@ -12,11 +12,15 @@
   horizon targets' limit), by :meth:`~dirigid_jax.tasks.Task.error_floor`; per controller the
   bound at its final state (:meth:`~dirigid_jax.tasks.Task.error_bound`) and its extent.
 
-The task experiments also run two controllers beyond the paper: ``horizon``
+The task experiments also run controllers beyond the paper: ``horizon``
 (:class:`~dirigid_jax.horizon.HorizonController`, receding-horizon gradient planning through the
-model) and ``sampling-sim`` (predictive sampling with MuJoCo rollouts,
-:class:`~dirigid_jax.sim.predictive.SimSamplingController`), whose wall-clock budget per call is
-the horizon controller's median ms per call measured in the same run. Horizon settings: the
+model) and predictive sampling with MuJoCo rollouts
+(:class:`~dirigid_jax.sim.predictive.SimSamplingController`) at a wall-clock budget per call of
+the horizon controller's median ms per call measured in the same run: ``sampling-sim`` with its
+rollouts shortened so that two fit in that budget (equal compute per call; the lookahead it could
+afford is recorded as ``rollout_steps``), and ``sampling-sim-long`` with the default rollouts of
+20 control steps, at least two per call whatever they cost (more compute than the horizon
+controller; its ms per call says how much). Horizon settings: the
 :class:`~dirigid_jax.horizon.HorizonSettings` defaults (recorded in the JSON).
 
 Durations: the authors' time limits for the task experiments (5.5 s and 3.5 s); 10 s for the rope
@@ -36,8 +40,14 @@ from dirigid_jax.loop import paper_controller, run_closed_loop
 
 __all__ = ["TASK_CONTROLLERS", "controller_summary", "error_floors", "run_stretch", "run_task"]
 
-TASK_CONTROLLERS = ("new", "benchmark", "horizon", "sampling-sim")
-COLOURS = {"new": "b", "benchmark": "r", "horizon": "g", "sampling-sim": "m"}
+TASK_CONTROLLERS = ("new", "benchmark", "horizon", "sampling-sim", "sampling-sim-long")
+COLOURS = {
+    "new": "b",
+    "benchmark": "r",
+    "horizon": "g",
+    "sampling-sim": "m",
+    "sampling-sim-long": "c",
+}
 
 STRETCH = {
     "stretch-rope": ("rope-wrapping-cylinder", 10.0, (None,)),
@@ -168,7 +178,10 @@ def _task_controller(kind: str, scene: Any, task: Any, params: str | None, budge
     from dirigid_jax.sim.predictive import SimSamplingController, SimSamplingSettings
 
     radius = base.controller.spec.settings.radius  # type: ignore[attr-defined]
-    return SimSamplingController(scene, task, SimSamplingSettings(budget_ms=budget_ms), radius)
+    # sampling-sim: rollouts shortened so that two fit in the budget (equal compute per call);
+    # sampling-sim-long: the default rollouts, at least two per call whatever they cost.
+    settings = SimSamplingSettings(budget_ms=budget_ms, fit_budget=kind == "sampling-sim")
+    return SimSamplingController(scene, task, settings, radius, name=kind)
 
 
 def run_task(
@@ -224,9 +237,12 @@ def run_task(
             "controller": summary,
             "files": grab.save(out, f"-{kind}") if grab is not None else {},
         }
-        if kind == "sampling-sim":
+        if kind.startswith("sampling-sim"):
             result[kind]["budget_ms"] = budget_ms
             result[kind]["rollouts_per_call"] = float(np.mean(np.asarray(log.iterations)[1:]))
+            result[kind]["rollout_steps"] = ctrl.rollout_steps
+            result[kind]["step_ms"] = ctrl.step_ms
+            result[kind]["cost_ms"] = ctrl.cost_ms
         if kind == "horizon":
             result[kind]["settings"] = _settings_dict(ctrl.settings)
     pyplot = plt()

@@ -19,6 +19,8 @@ __all__ = ["CAUSES", "claims", "write_report"]
 HOLDS, PARTLY, FAILS, MISSING = "holds", "partly holds", "does not hold here", "not run"
 
 # What investigating the runs found where a claim fails (the figures come from the JSONs).
+TASK_KEYS = ("new", "benchmark", "horizon", "sampling-sim", "sampling-sim-long")
+
 CAUSES = {
     "pull_back": (
         "After the 180 degree turn the clamped rope end has swung round; pushing back into the "
@@ -40,6 +42,12 @@ CAUSES = {
         "iteration per call) while the cover points that wrap round the box corners are still "
         "uncovered. The benchmark's least squares asks for large rotations, which its weighted "
         "clamp (1/400 m/rad) lets through and the scene's 10 rad/s limit clips."
+    ),
+    "horizon_vs_sim_cloth": (
+        "The simulator's rollouts see the cloth's real response, the model's do not; their cost "
+        "(the task error at the rollout's end plus a stretching penalty) lets the sampler buy "
+        "coverage with stretch, so its gamma goes well past gamma_s + 0.02, near which the "
+        "horizon controller's penalty keeps the cloth. The rule compares task errors only."
     ),
 }
 
@@ -231,15 +239,34 @@ def claims(d: dict[str, dict[str, Any] | None]) -> list[dict[str, str]]:
             CAUSES.get(f"horizon_{label}", ""),
         )
         if sim:
+            ev_sim = (
+                f"horizon {_f(hz['final_error'])} vs sampling-sim {_f(sim['final_error'])} "
+                f"({_f(sim.get('rollouts_per_call'), 1)} rollouts of "
+                f"{sim.get('rollout_steps', '?')} control steps per call in "
+                f"{_f(sim['controller']['ms_per_call_median'], 1)} ms, against the horizon's "
+                f"{_f(hz['controller']['ms_per_call_median'], 1)} ms; gamma max sampling-sim "
+                f"{_f(sim['gamma_max'])}, horizon {_f(hz['gamma_max'])})"
+            )
+            long = r.get("sampling-sim-long")
+            if long:
+                ratio = (
+                    long["controller"]["ms_per_call_median"]
+                    / hz["controller"]["ms_per_call_median"]
+                )
+                ev_sim += (
+                    f"; with {_f(ratio, 1)}x the horizon's time per call (rollouts of "
+                    f"{long.get('rollout_steps', '?')} steps, at least two) sampling-sim-long "
+                    f"ends at {_f(long['final_error'])}"
+                )
             add(
                 f"horizon_vs_sim_{label}",
                 f"Beyond the paper: at equal compute per call the horizon controller ends lower "
                 f"than sampling with the simulator ({label}).",
-                "horizon final error < sampling-sim final error.",
+                "horizon final error < sampling-sim final error (sampling-sim's rollouts "
+                "shortened so that two fit in the horizon's median time per call).",
                 HOLDS if hz["final_error"] < sim["final_error"] else FAILS,
-                f"horizon {_f(hz['final_error'])} vs sampling-sim {_f(sim['final_error'])} "
-                f"({_f(sim.get('rollouts_per_call'), 1)} rollouts per call in "
-                f"{_f(sim['controller']['ms_per_call_median'], 1)} ms)",
+                ev_sim,
+                CAUSES.get(f"horizon_vs_sim_{label}", ""),
             )
     tim = d.get("timing")
     if tim:
@@ -419,9 +446,11 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
         "## Task performance (Fig. 8 and 9)",
         "",
         "The paper's two controllers, and beyond the paper: `horizon` (receding-horizon gradient "
-        "planning through the model) and `sampling-sim` (predictive sampling with MuJoCo "
-        "rollouts at the horizon controller's median time per call; its evals are simulated "
-        "control steps).",
+        "planning through the model) and predictive sampling with MuJoCo rollouts at the "
+        "horizon controller's median time per call: `sampling-sim` with its rollouts shortened "
+        "so that two fit in that time (equal compute), `sampling-sim-long` with rollouts of 20 "
+        "control steps, at least two per call whatever they cost; their evals are simulated "
+        "control steps.",
         "",
         "| task | controller | initial error (m) | final error | min error | done | gamma max | "
         "ms / call | evals / call | final bound (extent) |",
@@ -432,7 +461,7 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
         r = d.get(n)
         if not r:
             continue
-        for key in ("new", "benchmark", "horizon", "sampling-sim"):
+        for key in TASK_KEYS:
             if key not in r:
                 continue
             x = r[key]
@@ -468,7 +497,7 @@ def write_report(dir_: str | Path, out: str | Path | None = None) -> Path:
         if not r:
             continue
         L += ["", img(n)]
-        for key in ("new", "benchmark", "horizon", "sampling-sim"):
+        for key in TASK_KEYS:
             for which in ("start", "end"):
                 p = d_ / f"{n}-{key}-{which}.png"
                 if p.exists():
