@@ -18,12 +18,17 @@ objective (``loop_objective2``: the state's terms made once per call, outside th
 call makes them), projections (as the loop makes them without the Clarabel fallback: the
 closed form while no cone is active, Dykstra's sweeps otherwise); ``dispatch_and_checks_ms``
 is the validated call minus the bare jitted function, ``rest_ms`` what the parts leave
-unexplained (line-search bookkeeping, the loop itself).
+unexplained (line-search bookkeeping, the loop itself). ``one_iteration_ms`` is the bare call
+with the search capped at one outer iteration (the constraints, the objective's state terms, the
+start, one iteration and the report), ``per_further_iteration_ms`` what each further iteration
+adds (the bare call's difference over the iterations beyond the first); the three calls are
+sampled in rotation.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -165,12 +170,21 @@ def profile(c, state, desired, q, info) -> dict:
     }
     w_j = jax.numpy.asarray(w)
     z = jax.numpy.zeros(12)
-    calls, bares = _timing.paired_samples(
-        lambda: c(state, desired)[0],
-        lambda: _BARE(spec, state, d_j, w_j, z)[0],
-        21,
+    # The same call capped at one outer iteration: what a call costs before its search repeats.
+    spec1 = dataclasses.replace(
+        spec, optimizer=dataclasses.replace(spec.optimizer, max_iterations=1)
     )
-    call, bare = float(np.median(calls)), float(np.median(bares))
+    t = _timing.round_robin(
+        {
+            "call": lambda: c(state, desired)[0],
+            "bare": lambda: _BARE(spec, state, d_j, w_j, z)[0],
+            "one": lambda: _BARE(spec1, state, d_j, w_j, z)[0],
+        },
+        21,
+        inner=1,
+    )
+    call, bare = float(np.median(t["call"])), float(np.median(t["bare"]))
+    one = float(np.median(t["one"]))
     out = {f"{k}_ms_each": t * 1e3 for k, (t, _) in parts.items()}
     out.update({f"{k}_count": n for k, (_, n) in parts.items()})
     out.update({f"{k}_ms": t * n * 1e3 for k, (t, n) in parts.items()})
@@ -179,6 +193,9 @@ def profile(c, state, desired, q, info) -> dict:
     out["bare_jitted_ms"] = bare * 1e3
     out["dispatch_and_checks_ms"] = (call - bare) * 1e3
     out["rest_ms"] = bare * 1e3 - explained
+    out["one_iteration_ms"] = one * 1e3
+    iters = int(info.iterations)
+    out["per_further_iteration_ms"] = (bare - one) * 1e3 / (iters - 1) if iters > 1 else None
     return out
 
 
@@ -270,7 +287,7 @@ def main(argv=None) -> int:
                         )
                         + f"; call {pf['call_ms']:.3f}, bare jitted {pf['bare_jitted_ms']:.3f}"
                         + f", dispatch+checks {pf['dispatch_and_checks_ms']:.3f}"
-                        + f", rest {pf['rest_ms']:.3f}"
+                        + f", rest {pf['rest_ms']:.3f}; one iteration {pf['one_iteration_ms']:.3f}"
                     )
                 cases.append(row)
                 row_ms[(name, backend)] = ms

@@ -5,7 +5,7 @@ MuJoCo rollouts, in closed loop on the two task scenes.
         [--iterations 5 10 20] [--factors 1 2 4]
 
 Per task (the task experiment's scene, duration and settled start; free grippers, the paper's
-parameters): the horizon controller with each number of Adam iterations per call (the default
+parameters, float64 as the experiments run): the horizon controller with each number of Adam iterations per call (the default
 settings otherwise; its median ms per call is its compute), then predictive sampling with the
 simulator (:class:`~dirigid_jax.sim.predictive.SimSamplingController`) at budgets of ``factor``
 times the median ms per call of the horizon run with the default iterations, its rollouts
@@ -165,6 +165,10 @@ def main(argv: list[str] | None = None) -> int:
         help="sampling budgets as multiples of the default horizon's ms per call (1 2 4)",
     )
     args = ap.parse_args(argv)
+    import jax
+
+    # As the experiments run (`dirigid experiment`): float64 states, scenes and controllers.
+    jax.config.update("jax_enable_x64", True)
     if any(k < 1 for k in args.iterations):
         ap.error("--iterations: expected integers >= 1")
     if any(not np.isfinite(f) or f <= 0 for f in args.factors):
@@ -175,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "horizon_vs_sim",
         "machine": _timing.machine(),
         "quick": args.quick,
+        "x64": bool(jax.config.read("jax_enable_x64")),
         "tasks": {n: run_task(n, args.quick, iterations, factors) for n in args.tasks},
     }
     _timing.write_json(args.out, result)
