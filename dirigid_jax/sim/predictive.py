@@ -15,10 +15,10 @@ Each replanning call, from the scene's current state (saved and restored bit-exa
 
 Two candidates of ``knots * substeps`` control steps can cost more than the budget. With
 ``fit_budget`` the first call first times a few simulated control steps and the cost of a state
-(from the saved state, restored afterwards) and shortens the rollouts so that two of them fit in ``budget_ms``: fewer
-knots of ``substeps`` steps, or one knot of fewer steps (at least one); the lookahead used is
-reported (``rollout_steps``). Without it the two-rollout floor may exceed the budget (the call's
-measured time says by how much).
+(from the saved state, restored afterwards) and shortens the rollouts so that two of them fit in
+``budget_ms``: fewer knots of ``substeps`` steps, or one knot of fewer steps (at least one); the
+lookahead used is reported (``rollout_steps``). Without it the two-rollout floor may exceed the
+budget (the call's measured time says by how much).
 
 The simulator sees what no model does (gravity, friction, contacts), but each candidate costs as
 much as simulating its whole horizon.
