@@ -116,24 +116,15 @@ def plot(result: dict, path: Path) -> None:
     tasks = result["tasks"]
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 3.8), squeeze=False)
     for ax, (name, r) in zip(axes[0], tasks.items(), strict=True):
-        h = r["horizon"]
-        ax.plot(
-            [x["ms_per_call_median"] for x in h],
-            [x["final_error"] for x in h],
-            "g-o",
-            label="horizon",
-        )
-        for x in h:
-            ax.annotate(f"{x['iterations']} it", (x["ms_per_call_median"], x["final_error"]))
-        s = r["sim"]
-        ax.plot(
-            [x["ms_per_call_median"] for x in s],
-            [x["final_error"] for x in s],
-            "m-s",
-            label="sampling-sim (fitted)",
-        )
-        for x in s:
-            ax.annotate(f"{x['rollout_steps']} st", (x["ms_per_call_median"], x["final_error"]))
+        for runs, style, label, tag in (
+            (r["horizon"], "g-o", "horizon", lambda x: f"{x['iterations']} it"),
+            (r["sim"], "m-s", "sampling-sim (fitted)", lambda x: f"{x['rollout_steps']} st"),
+        ):
+            xs = [x["ms_per_call_median"] for x in runs]
+            ys = [x["final_error"] for x in runs]
+            ax.plot(xs, ys, style, label=label)
+            for x, px, py in zip(runs, xs, ys, strict=True):
+                ax.annotate(tag(x), (px, py))
         lg = r["sim_long"]
         ax.plot([lg["ms_per_call_median"]], [lg["final_error"]], "c^", label="sampling-sim-long")
         ax.set_xscale("log")
