@@ -230,6 +230,13 @@ def test_cli_help_and_bad_input(tmp_path, capsys, monkeypatch):
     assert out.returncode == 0 and "timing" in out.stdout
 
 
+def test_report_knows_every_task_controller():
+    from dirigid_jax.experiments.closed_loop import TASK_CONTROLLERS
+    from dirigid_jax.experiments.report import TASK_KEYS
+
+    assert TASK_KEYS == TASK_CONTROLLERS
+
+
 def test_report_written_elsewhere_links_its_images(tmp_path):
     """A report written outside the results folder (into a folder it creates) links the images
     there by relative paths with ``..``."""

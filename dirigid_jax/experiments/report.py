@@ -18,9 +18,10 @@ __all__ = ["CAUSES", "claims", "write_report"]
 
 HOLDS, PARTLY, FAILS, MISSING = "holds", "partly holds", "does not hold here", "not run"
 
-# What investigating the runs found where a claim fails (the figures come from the JSONs).
+# The task experiments' controllers, in the order of their table rows and images.
 TASK_KEYS = ("new", "benchmark", "horizon", "sampling-sim", "sampling-sim-long")
 
+# What investigating the runs found where a claim fails (the figures come from the JSONs).
 CAUSES = {
     "pull_back": (
         "After the 180 degree turn the clamped rope end has swung round; pushing back into the "
