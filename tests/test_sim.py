@@ -552,8 +552,16 @@ def test_sim_sampling_restores_the_scene_and_fits_its_rollouts_to_the_budget(fit
     c = SimSamplingController(s, task, SimSamplingSettings(budget_ms=budget, fit_budget=fit))
     before = s.save_state()
     obs0 = s.observe()
-    for _ in range(3):
+    for call in range(3):
         cmd, info = c(None, obs=obs0)
+        if call == 0:
+            # The first candidate (the zero nominal plan) was rolled out from the call's state:
+            # the same cost as rolling it out here (also after the fit's timed steps).
+            obs = None
+            for _ in range(c.rollout_steps):
+                obs = s.step(np.zeros((2, 6)))
+            assert info["objective_start"] == c._cost(obs)
+            s.load_state(before)
         after = s.save_state()
         assert set(after) == set(before)
         for k in before:
