@@ -555,6 +555,7 @@ def test_sim_sampling_restores_the_scene_and_fits_its_rollouts_to_the_budget(fit
     for call in range(3):
         cmd, info = c(None, obs=obs0)
         if call == 0:
+            info0 = info
             # The first candidate (the zero nominal plan) was rolled out from the call's state:
             # the same cost as rolling it out here (also after the fit's timed steps).
             obs = None
@@ -579,5 +580,10 @@ def test_sim_sampling_restores_the_scene_and_fits_its_rollouts_to_the_budget(fit
         assert c.rollout_steps <= max(steps, 1)
     else:
         assert (c.knots, c.substeps, c.step_ms) == (4, 5, None)
+    # reset: the nominal plan and the noise stream start again (the first candidate's cost, a
+    # rollout of the zero plan from the same state, is the first call's again).
+    first = info0["objective_start"]
+    c.reset()
+    assert c(None, obs=obs0)[1]["objective_start"] == first
     with pytest.raises(ValueError, match="fit_budget"):
         SimSamplingSettings(fit_budget="yes")

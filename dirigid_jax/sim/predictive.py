@@ -108,6 +108,14 @@ class SimSamplingController:
         self.step_ms: float | None = None  # fit_budget: the timed control step (ms)
         self.cost_ms: float | None = None  # fit_budget: the timed cost of one end state (ms)
 
+    def reset(self) -> None:
+        """Forget the nominal plan and restart the noise stream (as a new controller would; a
+        fitted rollout length is kept, since the budget and the scene are the same)."""
+        self._rng = np.random.default_rng(self.settings.seed)
+        self._nominal = np.zeros((self.knots, self.scene.num_grippers, 6))
+        self._calls = 0
+        self.last_samples = 0
+
     @property
     def rollout_steps(self) -> int:
         """Control steps per candidate rollout (the lookahead), after any fit to the budget."""
