@@ -87,7 +87,9 @@ class HorizonSettings:
 
     Attributes:
         horizon: plan steps H >= 1. substeps: control steps per plan step (>= 1).
-        iterations: Adam steps per replanning call (>= 0). learning_rate: Adam step (m/s).
+        iterations: Adam steps per replanning call (>= 0). learning_rate: Adam step (m/s;
+            0.003 since 0.03 left the warm-started plan unimproved in 55-60 % of the task
+            scenes' calls, see docs/horizon.md).
         num_samples: sampled constant-twist seed plans (>= 0).
         stretch_weight: weight of ``relu(gamma_soft - gamma_s)^2`` per step (m).
         effort_weight: weight of ``|q|^2`` per step (m s^2 / m^2).
@@ -108,7 +110,7 @@ class HorizonSettings:
     horizon: int = static_field(default=10)
     substeps: int = static_field(default=5)
     iterations: int = static_field(default=10)
-    learning_rate: float = static_field(default=0.03)
+    learning_rate: float = static_field(default=0.003)
     num_samples: int = static_field(default=8)
     stretch_weight: float = static_field(default=50.0)
     effort_weight: float = static_field(default=1e-3)

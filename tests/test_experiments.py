@@ -119,6 +119,7 @@ def check_tasks(d, names):
         assert r["sampling-sim-long"]["rollout_steps"] == 20
         assert r["sampling-sim-long"]["step_ms"] is None
         assert r["horizon"]["settings"]["horizon"] >= 1
+        assert 0.0 <= r["horizon"]["unimproved_fraction"] <= 1.0
 
 
 def check_fitting(d, names):

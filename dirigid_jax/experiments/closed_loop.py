@@ -245,6 +245,9 @@ def run_task(
             result[kind]["cost_ms"] = ctrl.cost_ms
         if kind == "horizon":
             result[kind]["settings"] = _settings_dict(ctrl.settings)
+            # Calls whose optimised plan was no better than its seed (the optimiser idle).
+            start, end = (np.asarray(log.arrays[k]) for k in ("objective_start", "objective_end"))
+            result[kind]["unimproved_fraction"] = float(np.mean(end >= start))
     pyplot = plt()
     fig, (ax, ax2) = pyplot.subplots(1, 2, figsize=(12, 3.5))
     for kind in TASK_CONTROLLERS:
