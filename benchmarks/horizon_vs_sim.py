@@ -39,7 +39,7 @@ TASKS = {
 }
 
 
-def _record(log: Any, task: Any, extra: dict[str, Any]) -> dict[str, Any]:
+def _record(log: Any, extra: dict[str, Any]) -> dict[str, Any]:
     from dirigid_jax.experiments.closed_loop import controller_summary
 
     err = np.asarray(log.task_error)
@@ -75,7 +75,7 @@ def run_task(name: str, quick: bool, iterations: list[int], factors: list[float]
     for k in iterations:
         ctrl = HorizonController(base, task, HorizonSettings(iterations=k))
         log = run_closed_loop(scene, ctrl, steps, task=task, progress=False)
-        rec = _record(log, task, {"iterations": k})
+        rec = _record(log, {"iterations": k})
         out["horizon"].append(rec)
         print(f"{name} horizon iterations {k}: {rec}", flush=True)
         if k == default_iterations or budget is None:
@@ -89,7 +89,6 @@ def run_task(name: str, quick: bool, iterations: list[int], factors: list[float]
         log = run_closed_loop(scene, ctrl, steps, task=task, progress=False)
         rec = _record(
             log,
-            task,
             {
                 "factor": f,
                 "fit_budget": fit,

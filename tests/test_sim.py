@@ -587,3 +587,25 @@ def test_sim_sampling_restores_the_scene_and_fits_its_rollouts_to_the_budget(fit
     assert c(None, obs=obs0)[1]["objective_start"] == first
     with pytest.raises(ValueError, match="fit_budget"):
         SimSamplingSettings(fit_budget="yes")
+
+
+def test_sim_sampling_restores_the_scene_when_a_rollout_fails(monkeypatch):
+    from dirigid_jax.experiments.paper_tasks import paper_task
+    from dirigid_jax.sim.predictive import SimSamplingController, SimSamplingSettings
+
+    s = _fresh("rope-matching-zig-path")
+    c = SimSamplingController(s, paper_task(s), SimSamplingSettings(budget_ms=1.0))
+    before = s.save_state()
+    real_step, calls = s.step, []
+
+    def failing_step(twist):  # fails inside the second candidate's rollout
+        calls.append(1)
+        if len(calls) == 25:
+            raise RuntimeError("simulator failed")
+        return real_step(twist)
+
+    monkeypatch.setattr(s, "step", failing_step)
+    with pytest.raises(RuntimeError, match="simulator failed"):
+        c(None, obs=s.observe())
+    monkeypatch.undo()
+    np.testing.assert_array_equal(s.save_state()["physics"], before["physics"])

@@ -99,14 +99,11 @@ class SimSamplingController:
         self.settings = settings or SimSamplingSettings()
         self.radius = float(radius)
         self.name = name
-        self._rng = np.random.default_rng(self.settings.seed)
         self.knots, self.substeps = self.settings.knots, self.settings.substeps
-        self._nominal = np.zeros((self.knots, scene.num_grippers, 6))
-        self._calls = 0
         self._fitted = not self.settings.fit_budget
-        self.last_samples = 0
         self.step_ms: float | None = None  # fit_budget: the timed control step (ms)
         self.cost_ms: float | None = None  # fit_budget: the timed cost of one end state (ms)
+        self.reset()
 
     def reset(self) -> None:
         """Forget the nominal plan and restart the noise stream (as a new controller would; a
@@ -140,7 +137,7 @@ class SimSamplingController:
         per_rollout = self.settings.budget_ms / 2.0 - self.cost_ms
         steps = int(per_rollout / max(self.step_ms, 1e-9))
         self.knots, self.substeps = fitted_rollout(self.knots, self.substeps, steps)
-        self._nominal = np.zeros((self.knots, self.scene.num_grippers, 6))
+        self._nominal = np.zeros((self.knots, self.scene.num_grippers, 6))  # of the new length
         self._fitted = True
 
     def _cost(self, obs: Any) -> float:
@@ -188,8 +185,10 @@ class SimSamplingController:
                 elapsed = (time.perf_counter() - t0) * 1e3
                 if n >= 2 and elapsed * (n + 1) / n > s.budget_ms:
                     break
-        finally:
+        except BaseException:
+            # Each rollout above is undone right after it; only an interrupted one is not.
             self.scene.load_state(saved)
+            raise
         self.last_samples = n
         cmd = _clip_ball(best_plan[0], self.radius)
         self._calls += 1
