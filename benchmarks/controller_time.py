@@ -21,8 +21,12 @@ is the validated call minus the bare jitted function, ``rest_ms`` what the parts
 unexplained (line-search bookkeeping, the loop itself). ``one_iteration_ms`` is the bare call
 with the search capped at one outer iteration (the constraints, the objective's state terms, the
 start, one iteration and the report), ``per_further_iteration_ms`` what each further iteration
-adds (the bare call's difference over the iterations beyond the first); the three calls are
-sampled in rotation.
+adds (the bare call's difference over the iterations beyond the first). On the CPU, objects of
+up to ``controllers.SEQUENTIAL_MAX_POINTS`` points are run by ``NewController`` through the same
+program compiled with XLA's memory-optimised (sequential) scheduler: ``bare_sequential_ms`` is
+that program bare, ``sequential_over_default`` its ratio to the bare default-scheduled
+``new_control``, and ``dispatch_and_checks_ms`` is then taken against it. The calls are sampled
+in rotation.
 """
 
 from __future__ import annotations
@@ -174,24 +178,28 @@ def profile(c, state, desired, q, info) -> dict:
     spec1 = dataclasses.replace(
         spec, optimizer=dataclasses.replace(spec.optimizer, max_iterations=1)
     )
-    t = _timing.round_robin(
-        {
-            "call": lambda: c(state, desired)[0],
-            "bare": lambda: _BARE(spec, state, d_j, w_j, z)[0],
-            "one": lambda: _BARE(spec1, state, d_j, w_j, z)[0],
-        },
-        21,
-        inner=1,
-    )
+    fns = {
+        "call": lambda: c(state, desired)[0],
+        "bare": lambda: _BARE(spec, state, d_j, w_j, z)[0],
+        "one": lambda: _BARE(spec1, state, d_j, w_j, z)[0],
+    }
+    sequential = ctl._sequential_applies(state)
+    if sequential:  # the program NewController runs for this object on the CPU
+        fns["bare_sequential"] = lambda: ctl._new_control_sequential(spec, state, d_j, w_j, z)[0]
+    t = _timing.round_robin(fns, 21, inner=1)
     call, bare = float(np.median(t["call"])), float(np.median(t["bare"]))
     one = float(np.median(t["one"]))
+    run = float(np.median(t["bare_sequential"])) if sequential else bare
     out = {f"{k}_ms_each": t * 1e3 for k, (t, _) in parts.items()}
     out.update({f"{k}_count": n for k, (_, n) in parts.items()})
     out.update({f"{k}_ms": t * n * 1e3 for k, (t, n) in parts.items()})
     explained = sum(t * n for t, n in parts.values()) * 1e3
     out["call_ms"] = call * 1e3
     out["bare_jitted_ms"] = bare * 1e3
-    out["dispatch_and_checks_ms"] = (call - bare) * 1e3
+    if sequential:
+        out["bare_sequential_ms"] = run * 1e3
+        out["sequential_over_default"] = run / bare
+    out["dispatch_and_checks_ms"] = (call - run) * 1e3
     out["rest_ms"] = bare * 1e3 - explained
     out["one_iteration_ms"] = one * 1e3
     iters = int(info.iterations)
@@ -286,6 +294,12 @@ def main(argv=None) -> int:
                             )
                         )
                         + f"; call {pf['call_ms']:.3f}, bare jitted {pf['bare_jitted_ms']:.3f}"
+                        + (
+                            f", sequential {pf['bare_sequential_ms']:.3f}"
+                            f" ({pf['sequential_over_default']:.2f}x)"
+                            if "bare_sequential_ms" in pf
+                            else ""
+                        )
                         + f", dispatch+checks {pf['dispatch_and_checks_ms']:.3f}"
                         + f", rest {pf['rest_ms']:.3f}; one iteration {pf['one_iteration_ms']:.3f}"
                     )

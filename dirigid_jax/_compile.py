@@ -6,6 +6,13 @@ controller's rollouts and their gradients, the new controller's search on large 
 own fused loops are faster (``benchmarks/xla_cpu_flags.py``, ``docs/library.md``). The option is
 given to those programs' ``jax.jit`` (``compiler_options``), never set as a process flag; the
 library sets no XLA flag.
+
+The new controller's call on small objects (ropes) is a different kind of program: a few hundred
+tiny operations in loops, each far cheaper than handing it to another thread. XLA's default CPU
+scheduler orders them so that independent ones run concurrently on its worker threads, and the
+hand-offs cost more than the operations; its memory-optimised scheduler orders them one after
+the other (:data:`CPU_SEQUENTIAL_OPTIONS`: the same operations and the same results, fewer
+hand-offs; ``benchmarks/controller_time.py``).
 """
 
 from __future__ import annotations
@@ -14,20 +21,27 @@ from typing import Any
 
 import jax
 
-__all__ = ["CPU_COMPILE_OPTIONS", "call_with_cpu_options", "cpu_options_apply"]
+__all__ = [
+    "CPU_COMPILE_OPTIONS",
+    "CPU_SEQUENTIAL_OPTIONS",
+    "call_with_cpu_options",
+    "cpu_options_apply",
+]
 
 CPU_COMPILE_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
-_REJECTED: list[bool] = []  # set once if this jaxlib rejects the option
+CPU_SEQUENTIAL_OPTIONS = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+_REJECTED: list[bool] = []  # set once if this jaxlib rejects an option (then none is used)
 
 
 def cpu_options_apply() -> bool:
-    """Whether :data:`CPU_COMPILE_OPTIONS` are used: on the CPU backend, unless this jaxlib has
-    rejected them."""
+    """Whether the CPU compile options (:data:`CPU_COMPILE_OPTIONS`,
+    :data:`CPU_SEQUENTIAL_OPTIONS`) are used: on the CPU backend, unless this jaxlib has rejected
+    one of them."""
     return jax.default_backend() == "cpu" and not _REJECTED
 
 
 def call_with_cpu_options(with_options: Any, default: Any, *args: Any) -> Any:
-    """``with_options(*args)`` (the program jitted with :data:`CPU_COMPILE_OPTIONS`) where
+    """``with_options(*args)`` (the program jitted with CPU compile options) where
     :func:`cpu_options_apply`, ``default(*args)`` elsewhere and where a jaxlib rejects the
     option ("No such compile option": detected once, then always the default); any other error
     is raised."""

@@ -32,7 +32,12 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from dirigid_jax import _checks
-from dirigid_jax._compile import CPU_COMPILE_OPTIONS, call_with_cpu_options, cpu_options_apply
+from dirigid_jax._compile import (
+    CPU_COMPILE_OPTIONS,
+    CPU_SEQUENTIAL_OPTIONS,
+    call_with_cpu_options,
+    cpu_options_apply,
+)
 from dirigid_jax._math import cast_floats, safe_norm, safe_normalize, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import (
@@ -335,15 +340,40 @@ _screen_jit = jax.jit(screened_stretch)
 _new_control_cpu = jax.jit(_new_control_core, compiler_options=CPU_COMPILE_OPTIONS)
 _new_control_default = jax.jit(_new_control_core)
 
+# Small objects (NewController's validated call on the CPU): the one program, scheduled one
+# operation after another (:data:`~dirigid_jax._compile.CPU_SEQUENTIAL_OPTIONS`; the same
+# operations, so the same commands to the last bit). Up to SEQUENTIAL_MAX_POINTS points, where
+# the call is a few hundred tiny operations and handing them between XLA's worker threads cost
+# more than they do (rope 29, alternated in one process: see docs/library.md); a 400-point cloth
+# is faster with XLA's default, concurrent order.
+SEQUENTIAL_MAX_POINTS = 200
+_new_control_sequential = jax.jit(_new_control_core, compiler_options=CPU_SEQUENTIAL_OPTIONS)
 
-def _split_applies(spec: NewControllerSpec, state: ObjectState) -> bool:
+
+def _untraced(*args: Any) -> bool:
+    """No argument is traced: the call is not inside a caller's ``jit``/``vmap``/``grad``,
+    where a program of one's own (compile options) cannot be used."""
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
+
+
+def _split_applies(spec: NewControllerSpec, state: ObjectState, *args: Any) -> bool:
+    """Whether the CPU split applies to this call (``args``: its other array arguments)."""
     p = state.points
     return (
         spec.stretch_screen is not None
         and p.shape[0] >= SPLIT_MIN_POINTS
         and p.dtype == np.float64
-        and not isinstance(p, jax.core.Tracer)
         and cpu_options_apply()  # two programs only where the second gets the options
+        and _untraced(state, args)
+    )
+
+
+def _sequential_applies(state: ObjectState, *args: Any) -> bool:
+    """Whether the sequentially scheduled program applies (``args``: the call's other arrays)."""
+    return (
+        state.points.shape[0] <= SEQUENTIAL_MAX_POINTS
+        and cpu_options_apply()
+        and _untraced(state, args)
     )
 
 
@@ -534,10 +564,14 @@ class NewController:
         x0 = None
         if warm_start is not None:
             x0 = _as_twist("warm_start", warm_start, self.obj.grasp.shape[0])
-        if _split_applies(self._spec, state):
+        if _split_applies(self._spec, state, pd, w, x0):
             stretched = _screen_jit(self._spec, state)
             return call_with_cpu_options(
                 _new_control_cpu, _new_control_default, self._spec, state, pd, w, x0, stretched
+            )
+        if _sequential_applies(state, pd, w, x0):
+            return call_with_cpu_options(
+                _new_control_sequential, new_control, self._spec, state, pd, w, x0
             )
         return new_control(self._spec, state, pd, w, x0)
 
@@ -664,15 +698,13 @@ def clamp_weighted(
     return jnp.where(over[:, None], q * (vmax / jnp.where(over, n, 1.0))[:, None], q), over
 
 
-@jax.jit
-def benchmark_control(
+def _benchmark_control_core(
     spec: BenchmarkSpec,
     state: ObjectState,
-    desired: Float[Array, "P 3"],
-    weights: Float[Array, " P"],
-) -> tuple[Float[Array, "G 6"], BenchmarkInfo]:
-    """Berenson 2013 (pure; vmap it). Returns the twist (G, 6) and the info. Jitted, so one
-    compiled program also when called outside ``jit``."""
+    desired: Array,
+    weights: Array,
+) -> tuple[Array, BenchmarkInfo]:
+    """:func:`benchmark_control`'s body."""
     dtype = state.points.dtype
     s = spec.settings
     params, obstacles, rest_lengths = cast_floats(
@@ -710,6 +742,25 @@ def benchmark_control(
         status=jnp.where(ok, Status.SOLVED, Status.SOLVER_ERROR).astype(jnp.int32),
     )
     return jnp.where(ok, q, jnp.zeros_like(q)), info
+
+
+@jax.jit
+def benchmark_control(
+    spec: BenchmarkSpec,
+    state: ObjectState,
+    desired: Float[Array, "P 3"],
+    weights: Float[Array, " P"],
+) -> tuple[Float[Array, "G 6"], BenchmarkInfo]:
+    """Berenson 2013 (pure; vmap it). Returns the twist (G, 6) and the info. Jitted, so one
+    compiled program also when called outside ``jit``."""
+    return _benchmark_control_core(spec, state, desired, weights)
+
+
+# Small objects on the CPU, as the new controller (:data:`SEQUENTIAL_MAX_POINTS`): the same
+# program scheduled one operation after another (rope 29: 0.67x the bare call, the same command).
+_benchmark_control_sequential = jax.jit(
+    _benchmark_control_core, compiler_options=CPU_SEQUENTIAL_OPTIONS
+)
 
 
 class BenchmarkController:
@@ -775,4 +826,8 @@ class BenchmarkController:
         """Command (G, 6) and :class:`~dirigid_jax.results.BenchmarkInfo` for one step."""
         check_state(self.obj, state)
         pd, w = _motion(self.obj, desired_velocity, weights)
+        if _sequential_applies(state, pd, w):
+            return call_with_cpu_options(
+                _benchmark_control_sequential, benchmark_control, self._spec, state, pd, w
+            )
         return benchmark_control(self._spec, state, pd, w)

@@ -740,6 +740,10 @@ def test_cpu_split_of_large_objects_gives_the_one_program_commands(monkeypatch):
     f32 = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), states[0])
     assert not ctl._split_applies(c.spec, f32)
     assert not jax.jit(lambda s: jnp.asarray(ctl._split_applies(c.spec, s)))(states[0])  # traced
+    # Under a caller's jit with the state concrete and the motion traced: the one program.
+    d = 0.05 * rng.standard_normal(np.asarray(states[0].points).shape)
+    qj = jax.jit(lambda d: c(states[0], d)[0])(jnp.asarray(d))
+    np.testing.assert_allclose(np.asarray(qj), np.asarray(c(states[0], d)[0]), rtol=0, atol=1e-12)
     # A jaxlib that rejects the compile option gets the default compile of the same program.
     unknown = jax.jit(ctl._new_control_core, compiler_options={"xla_cpu_no_such_option_x": ""})
     monkeypatch.setattr(ctl, "_new_control_cpu", unknown)
@@ -749,6 +753,64 @@ def test_cpu_split_of_large_objects_gives_the_one_program_commands(monkeypatch):
     assert _compile._REJECTED == [True]
     q0, _ = ctl.new_control(c.spec, states[0], jnp.asarray(d))
     np.testing.assert_allclose(np.asarray(q), np.asarray(q0), rtol=0, atol=1e-13)
+
+
+def test_small_objects_run_the_sequentially_scheduled_program_with_the_same_commands(monkeypatch):
+    # NewController's validated call on objects of up to SEQUENTIAL_MAX_POINTS points runs the
+    # program compiled with the memory-optimised (sequential) scheduler on the CPU: the same
+    # operations, so new_control's commands, iterations and statuses to the last bit, slack and
+    # stretched, with and without a warm start; not taken above the threshold or under a
+    # caller's jit; a jaxlib that rejects the option gets new_control itself.
+    from dirigid_jax import _compile
+
+    c = CONTROLLERS["jax"]
+    rng = np.random.default_rng(21)
+    cones = set()
+    pts = REST_POS * np.array([0.9, 1.0, 1.0])  # compressed, unwiggled: gamma = 1
+    slack = dj.ObjectState.create(pts, pts[[0, -1]], np.stack([np.eye(3)] * 2))
+    states = (slack, _state(rng, 1.3, 0.05), slack)
+    for state, warm in zip(states, (None, None, 0.01 * rng.standard_normal(12)), strict=True):
+        d = _desired(rng)
+        assert ctl._sequential_applies(state)
+        q, info = c(state, d, warm_start=warm)
+        w0 = None if warm is None else jnp.asarray(warm)
+        q0, info0 = ctl.new_control(c.spec, state, jnp.asarray(d), None, w0)
+        np.testing.assert_array_equal(np.asarray(q), np.asarray(q0))
+        assert int(info.iterations) == int(info0.iterations)
+        assert int(info.status) == int(info0.status)
+        assert float(info.objective_end) == float(info0.objective_end)
+        cones.add(bool(info.stretching_active))
+    assert cones == {False, True}
+    assert not jax.jit(lambda s: jnp.asarray(ctl._sequential_applies(s)))(state)  # traced
+    # A concrete state with a traced motion (a caller's jit over the desired velocities).
+    assert not jax.jit(lambda d: jnp.asarray(ctl._sequential_applies(state, d)))(jnp.ones(3))
+    monkeypatch.setattr(ctl, "SEQUENTIAL_MAX_POINTS", P - 1)
+    assert not ctl._sequential_applies(state)
+    monkeypatch.setattr(ctl, "SEQUENTIAL_MAX_POINTS", P)
+    unknown = jax.jit(ctl._new_control_core, compiler_options={"xla_cpu_no_such_option_y": ""})
+    monkeypatch.setattr(ctl, "_new_control_sequential", unknown)
+    monkeypatch.setattr(_compile, "_REJECTED", [])
+    q, _ = c(state, d)
+    assert _compile._REJECTED == [True]
+    np.testing.assert_array_equal(np.asarray(q), np.asarray(ctl.new_control(c.spec, state, d)[0]))
+
+
+def test_benchmark_controller_on_small_objects_runs_the_sequential_program_to_the_same_command():
+    # As the new controller's (above): the wrapper's sequentially scheduled program on the CPU
+    # gives benchmark_control's command and info to the last bit.
+    b = ctl.BenchmarkController(OBJ, dj.rope_edges(P), REST_POS, obstacles=OBSTACLES)
+    rng = np.random.default_rng(22)
+    for stretch in (0.9, 1.3):
+        state = _state(rng, stretch, 0.05)
+        d = _desired(rng)
+        assert ctl._sequential_applies(state)
+        q, info = b(state, d)
+        q0, info0 = ctl.benchmark_control(b.spec, state, jnp.asarray(d), jnp.ones(P))
+        np.testing.assert_array_equal(np.asarray(q), np.asarray(q0))
+        for f in ("stretched_edges", "severity", "clamped", "status"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(info, f)), np.asarray(getattr(info0, f))
+            )
 
 
 def test_benchmark_controller_equals_damped_least_squares():
