@@ -7,12 +7,12 @@ own fused loops are faster (``benchmarks/xla_cpu_flags.py``, ``docs/library.md``
 given to those programs' ``jax.jit`` (``compiler_options``), never set as a process flag; the
 library sets no XLA flag.
 
-The new controller's call on small objects (ropes) is a different kind of program: a few hundred
-tiny operations in loops, each far cheaper than handing it to another thread. XLA's default CPU
-scheduler orders them so that independent ones run concurrently on its worker threads, and the
-hand-offs cost more than the operations; its memory-optimised scheduler orders them one after
-the other (:data:`CPU_SEQUENTIAL_OPTIONS`: the same operations and the same results, fewer
-hand-offs; ``benchmarks/controller_time.py``).
+The controllers' calls on small objects (ropes) are a different kind of program: a few hundred
+tiny operations (in loops, for the new controller), each far cheaper than handing it to another
+thread. XLA's default CPU scheduler orders them so that independent ones run concurrently on
+its worker threads, and the hand-offs cost more than the operations; its memory-optimised
+scheduler orders them one after the other (:data:`CPU_SEQUENTIAL_OPTIONS`: the same operations
+and the same results, fewer hand-offs; ``benchmarks/controller_time.py``).
 """
 
 from __future__ import annotations
