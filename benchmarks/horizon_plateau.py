@@ -73,7 +73,7 @@ def run(changes: dict[str, Any], quick: bool) -> dict[str, Any]:
     settings = HorizonSettings(**changes)
     ctrl = HorizonController(paper_controller("new", scene).controller, task, settings)  # type: ignore[attr-defined]
     dtype = np.float32 if settings.precision == "float32" else np.float64
-    grid = field_grid(task, fill="extend")
+    grid = jnp.asarray(field_grid(task, fill="extend"))  # on the device once, not every step
     now: list[float] = []
     predicted: list[float] = []
 

@@ -5,11 +5,12 @@ MuJoCo rollouts, in closed loop on the two task scenes.
         [--iterations 5 10 20] [--factors 1 2 4]
 
 Per task (the task experiment's scene, duration and settled start; free grippers, the paper's
-parameters, float64 as the experiments run): the horizon controller with each number of Adam iterations per call (the default
-settings otherwise; its median ms per call is its compute), then predictive sampling with the
-simulator (:class:`~dirigid_jax.sim.predictive.SimSamplingController`) at budgets of ``factor``
-times the median ms per call of the horizon run with the default iterations, its rollouts
-shortened so that two fit in each budget (``fit_budget``: the lookahead each budget affords is
+parameters, float64 as the experiments run): the horizon controller with each number of Adam
+iterations per call (the default settings otherwise; its median ms per call is its compute),
+then predictive sampling with the simulator
+(:class:`~dirigid_jax.sim.predictive.SimSamplingController`) at budgets of ``factor`` times the
+median ms per call of the horizon run with the default iterations, its rollouts shortened so
+that two fit in each budget (``fit_budget``: the lookahead each budget affords is
 ``rollout_steps``), and once with the default 20-step rollouts (``sim_long``: at least two per
 call, whatever they cost). Every run records its final, minimum and done-step task error, its
 gamma maximum and its median and mean ms per call (the first call, with compilation, left out).
