@@ -13,6 +13,7 @@ Policy (documented in ``docs/conventions.md``):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -23,7 +24,10 @@ from dirigid_jax._pytree import is_concrete
 
 __all__ = [
     "ROTATION_TOLERANCE",
+    "SMALL_FINITE",
     "SYMMETRY_TOLERANCE",
+    "all_finite",
+    "any_negative",
     "array",
     "boolean",
     "grasp",
@@ -42,6 +46,28 @@ ROTATION_TOLERANCE = 1e-4
 SYMMETRY_TOLERANCE = 1e-6
 
 Dim = int | str
+
+# Arrays of up to this many values are checked for NaN/inf through Python floats, larger ones by
+# NumPy. Between jitted calls, one NumPy ufunc dispatch costs the next call far more than its own
+# 2 us (rope 29 controller, alternated: isfinite + all +32-45 us, Python floats +10-17 us for 12
+# to 87 values; the two cross near 300-600 values: benchmarks/checks_overhead.py).
+SMALL_FINITE = 256
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """``np.isfinite(a).all()`` for a NumPy array; through Python floats up to
+    :data:`SMALL_FINITE` values (see there)."""
+    if a.size <= SMALL_FINITE:
+        return all(map(math.isfinite, a.ravel().tolist()))
+    return bool(np.isfinite(a).all())
+
+
+def any_negative(a: np.ndarray) -> bool:
+    """``np.any(a < 0)`` for a non-empty, finite NumPy array (check :func:`all_finite` first),
+    through Python floats up to :data:`SMALL_FINITE` values as there."""
+    if a.size <= SMALL_FINITE:
+        return min(a.ravel().tolist()) < 0
+    return bool(np.any(a < 0))
 
 
 def _fmt(spec: Sequence[Dim], dims: dict[str, Any]) -> str:
@@ -91,7 +117,7 @@ def array(
     ):
         # The common case -- a float NumPy array whose every size is fixed or already bound --
         # takes the same checks without the bookkeeping below.
-        if finite and values and not np.isfinite(x).all():
+        if finite and values and not all_finite(x):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return jnp.asarray(x) if convert else x
     # Which argument bound each symbolic size (named in mismatch messages).
@@ -136,7 +162,7 @@ def array(
         x = x.astype(float) if isinstance(x, np.ndarray) else jnp.asarray(x, dtype=float)
     if finite and values:
         host = _host(x)
-        if host is not None and not np.isfinite(host).all():
+        if host is not None and not all_finite(host):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
     return jnp.asarray(x) if convert else x
 

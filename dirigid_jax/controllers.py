@@ -387,7 +387,7 @@ def _motion(
     if weights is None:
         return pd, (np.ones(dims["P"], dtype=np.dtype(pd.dtype)) if ones else None)
     w = _checks.array("weights", weights, ("P",), dims, convert=False)
-    if not isinstance(w, jax.core.Tracer) and np.any(np.asarray(w) < 0):
+    if not isinstance(w, jax.core.Tracer) and _checks.any_negative(np.asarray(w)):
         raise ValueError("weights: expected non-negative per-point weights")
     return pd, w
 

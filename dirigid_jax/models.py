@@ -21,7 +21,6 @@ Conventions (``docs/conventions.md``): twist[g] = [v, omega], v in the world fra
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any, TypeAlias
 
 import jax
@@ -437,17 +436,6 @@ _batch_predict_jit = jax.jit(_batched)
 _batch_predict_checked_jit = {flag: _checked(_batched, flag) for flag in (True, False)}
 
 
-_SMALL = 64  # values up to which _all_finite goes through Python floats
-
-
-def _all_finite(a: np.ndarray) -> bool:
-    """``np.isfinite(a).all()``; for a handful of values (one twist) through Python floats,
-    which right after a JAX call costs about half of NumPy's two ufunc dispatches (measured)."""
-    if a.size <= _SMALL:
-        return all(map(math.isfinite, a.ravel().tolist()))
-    return bool(np.isfinite(a).all())
-
-
 def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any:
     """Call the jitted core, raising ``ValueError`` for a non-finite concrete twist.
 
@@ -462,7 +450,7 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
     params, obj, state, *rest = args
     if isinstance(t, np.ndarray):
         out = plain(params, obj, state, t, *rest)
-        if not np.isfinite(t).all():
+        if not _checks.all_finite(t):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return out
     if isinstance(t, jax.core.Tracer):
@@ -472,7 +460,7 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
         # A CPU array already lies in host memory: NumPy reads it in place (~2-4 us for a twist),
         # cheaper than a second output of the compiled call and its read-back.
         out = plain(params, obj, state, t, *rest)
-        if not _all_finite(np.asarray(t)):
+        if not _checks.all_finite(np.asarray(t)):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return out
     host_flag = _host_flag_works(platform)

@@ -100,18 +100,51 @@ def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
     assert len(calls) == (0 if path == "in_place" else 3)  # the forced path was taken
 
 
-def test_in_place_check_of_many_values():
-    """Past a handful of values the in-place check is NumPy's; both forms agree."""
-    from dirigid_jax import models
+def test_finite_check_agrees_on_both_sides_of_its_size_switch():
+    """Up to SMALL_FINITE values the checks go through Python floats, past it through NumPy;
+    both forms find NaN and inf (or a negative value) anywhere (first, last, inside a 2-D
+    array) and accept the largest finite floats (and zeros)."""
+    from dirigid_jax import _checks
 
-    for n in (1, models._SMALL, models._SMALL + 1, 1000):
+    for n in (1, 12, _checks.SMALL_FINITE, _checks.SMALL_FINITE + 1, 1000):
         a = np.ones(n)
-        assert models._all_finite(a)
+        assert _checks.all_finite(a)
+        assert _checks.all_finite(np.full(n, np.finfo(float).max))
+        assert _checks.all_finite(np.full(n, np.finfo(np.float32).max, np.float32))
         for bad in (np.nan, np.inf, -np.inf):
+            for where in (0, n - 1):
+                b = a.copy()
+                b[where] = bad
+                assert not _checks.all_finite(b)
+                assert not _checks.all_finite(b.reshape(-1, 1))
+                assert not _checks.all_finite(b.astype(np.float32))
+        assert not _checks.any_negative(a) and not _checks.any_negative(0.0 * a)
+        for where in (0, n - 1):
             b = a.copy()
-            b[-1] = bad
-            assert not models._all_finite(b)
-            assert not models._all_finite(b.reshape(-1, 1))
+            b[where] = -1e-300
+            assert _checks.any_negative(b) and _checks.any_negative(b.reshape(-1, 1))
+
+
+def test_desired_velocity_of_nan_or_inf_is_rejected_on_both_sides_of_the_switch():
+    """The controller's desired velocities go through the same check: small objects by Python
+    floats, large ones by NumPy; either way a NaN names the argument."""
+    from dirigid_jax import _checks
+
+    for p in (8, _checks.SMALL_FINITE // 3 + 2):  # 24 and 258 desired values
+        rest_pos, rest, grasp, obj = _rope_obj(p)
+        ctrl = dj.NewController(obj, dj.stretching_pairs(rest_pos, rest, grasp))
+        state = dj.ObjectState.create(rest_pos, rest_pos[[0, p - 1]], np.stack([np.eye(3)] * 2))
+        desired = np.zeros((p, 3))
+        ctrl(state, desired)
+        for bad in (np.nan, np.inf):
+            d = desired.copy()
+            d[p // 2, 1] = bad
+            with pytest.raises(ValueError, match="desired_velocity: expected finite"):
+                ctrl(state, d)
+        w = np.ones(p)
+        w[-1] = -0.5
+        with pytest.raises(ValueError, match="weights: expected non-negative"):
+            ctrl(state, desired, w)
 
 
 def test_diminishing_and_others_reject(rope):
