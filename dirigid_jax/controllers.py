@@ -702,7 +702,7 @@ def _benchmark_control_core(
     spec: BenchmarkSpec,
     state: ObjectState,
     desired: Array,
-    weights: Array,
+    weights: Array | None = None,
 ) -> tuple[Array, BenchmarkInfo]:
     """:func:`benchmark_control`'s body."""
     dtype = state.points.dtype
@@ -711,6 +711,8 @@ def _benchmark_control_core(
         (spec.params, spec.obstacles, spec.rest_lengths), dtype
     )
     desired, weights = cast_floats((desired, weights), dtype)
+    if weights is None:  # made in the program, as in _new_control_core (the same bits)
+        weights = jax.lax.optimization_barrier(jnp.ones(state.points.shape[0], dtype))
     num_g = state.gripper_pos.shape[0]
     corr, corr_w, n_over = stretching_correction(state.points, spec.edges, rest_lengths, s)
     pd, w = benchmark_desired_motion(desired, weights, corr, corr_w)
@@ -749,10 +751,11 @@ def benchmark_control(
     spec: BenchmarkSpec,
     state: ObjectState,
     desired: Float[Array, "P 3"],
-    weights: Float[Array, " P"],
+    weights: Float[Array, " P"] | None = None,
 ) -> tuple[Float[Array, "G 6"], BenchmarkInfo]:
-    """Berenson 2013 (pure; vmap it). Returns the twist (G, 6) and the info. Jitted, so one
-    compiled program also when called outside ``jit``."""
+    """Berenson 2013 (pure; vmap it). Returns the twist (G, 6) and the info. ``weights`` None
+    means ones (made inside the program). Jitted, so one compiled program also when called
+    outside ``jit``."""
     return _benchmark_control_core(spec, state, desired, weights)
 
 
@@ -825,7 +828,7 @@ class BenchmarkController:
     ) -> tuple[Array, BenchmarkInfo]:
         """Command (G, 6) and :class:`~dirigid_jax.results.BenchmarkInfo` for one step."""
         check_state(self.obj, state)
-        pd, w = _motion(self.obj, desired_velocity, weights)
+        pd, w = _motion(self.obj, desired_velocity, weights, ones=False)
         if _sequential_applies(state, pd, w):
             return call_with_cpu_options(
                 _benchmark_control_sequential, benchmark_control, self._spec, state, pd, w

@@ -807,6 +807,9 @@ def test_benchmark_controller_on_small_objects_runs_the_sequential_program_to_th
         q, info = b(state, d)
         q0, info0 = ctl.benchmark_control(b.spec, state, jnp.asarray(d), jnp.ones(P))
         np.testing.assert_array_equal(np.asarray(q), np.asarray(q0))
+        # weights None (ones made inside the program, as the wrapper passes them): the same bits
+        q1, _ = ctl.benchmark_control(b.spec, state, jnp.asarray(d))
+        np.testing.assert_array_equal(np.asarray(q1), np.asarray(q0))
         for f in ("stretched_edges", "severity", "clamped", "status"):
             np.testing.assert_array_equal(
                 np.asarray(getattr(info, f)), np.asarray(getattr(info0, f))
