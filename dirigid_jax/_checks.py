@@ -63,8 +63,10 @@ def all_finite(a: np.ndarray) -> bool:
 
 
 def any_negative(a: np.ndarray) -> bool:
-    """``np.any(a < 0)`` for a non-empty, finite NumPy array (check :func:`all_finite` first),
-    through Python floats up to :data:`SMALL_FINITE` values as there."""
+    """``np.any(a < 0)`` for a finite NumPy array (check :func:`all_finite` first), through
+    Python floats up to :data:`SMALL_FINITE` values as there."""
+    if a.size == 0:
+        return False
     if a.size <= SMALL_FINITE:
         return min(a.ravel().tolist()) < 0
     return bool(np.any(a < 0))

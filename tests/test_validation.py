@@ -119,6 +119,7 @@ def test_finite_check_agrees_on_both_sides_of_its_size_switch():
                 assert not _checks.all_finite(b.reshape(-1, 1))
                 assert not _checks.all_finite(b.astype(np.float32))
         assert not _checks.any_negative(a) and not _checks.any_negative(0.0 * a)
+        assert _checks.all_finite(a[:0]) and not _checks.any_negative(a[:0])
         for where in (0, n - 1):
             b = a.copy()
             b[where] = -1e-300
@@ -130,7 +131,7 @@ def test_desired_velocity_of_nan_or_inf_is_rejected_on_both_sides_of_the_switch(
     floats, large ones by NumPy; either way a NaN names the argument."""
     from dirigid_jax import _checks
 
-    for p in (8, _checks.SMALL_FINITE // 3 + 2):  # 24 and 258 desired values
+    for p in (8, _checks.SMALL_FINITE // 3 + 2):  # 24 and 261 desired values
         rest_pos, rest, grasp, obj = _rope_obj(p)
         ctrl = dj.NewController(obj, dj.stretching_pairs(rest_pos, rest, grasp))
         state = dj.ObjectState.create(rest_pos, rest_pos[[0, p - 1]], np.stack([np.eye(3)] * 2))
