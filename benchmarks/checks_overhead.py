@@ -2,7 +2,7 @@
 
     python benchmarks/checks_overhead.py --out FILE.json [--quick]
 
-On this CPU a jitted call runs on the calling thread, and its time depends on what ran just
+On this CPU a small jitted call runs on the calling thread, and its time depends on what ran just
 before it: one NumPy ufunc dispatch (``np.isfinite(x).all()``, 1-2 us on its own) makes the next
 call of the new controller (rope 29, a few hundred small kernels) tens of microseconds slower,
 more than the check costs by itself. This script measures that, every call blocked on its own

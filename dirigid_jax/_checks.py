@@ -48,9 +48,9 @@ SYMMETRY_TOLERANCE = 1e-6
 Dim = int | str
 
 # Arrays of up to this many values are checked for NaN/inf through Python floats, larger ones by
-# NumPy. On the CPU a jitted call runs on the calling thread, and one NumPy ufunc dispatch just
-# before it cost the next call of a rope controller 24-40 us, against 4-17 us for Python floats
-# of 12-87 values; the two cross between 300 and 600 values (benchmarks/checks_overhead.py).
+# NumPy. On the CPU a small jitted call runs on the calling thread, and one NumPy ufunc dispatch
+# just before it cost the next call of a rope controller 24-40 us, against 4-17 us for Python
+# floats of 12-87 values; the two cross between 300 and 600 values (benchmarks/checks_overhead.py).
 SMALL_FINITE = 256
 
 

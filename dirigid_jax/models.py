@@ -384,7 +384,7 @@ def reach_bound(
 def _checked(fn: Any, host_flag: bool) -> Any:
     """For JAX-array twists off the host (a GPU's): the finiteness check rides along in the same
     compiled call (no extra dispatch, one scalar back). NumPy twists, and JAX twists on the CPU,
-    are checked with NumPy while the call runs (see :func:`_run_checked`).
+    are checked with NumPy after the call is dispatched (see :func:`_run_checked`).
 
     With ``host_flag`` the program writes the flag into host memory itself
     (``jax.memory.Space.Host``), so reading it waits for the program and for no separate
@@ -442,8 +442,11 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
     NumPy twists, and JAX twists that lie whole on a CPU device (so in host memory), are checked
     on the host: NumPy reads a CPU array in place, which costs less than a second output of the
     compiled call and its read-back (``benchmarks/predict_overhead.py``: ``validated`` against
-    ``flag_host``). The call is dispatched first and the twist checked while it runs (JAX
-    dispatches asynchronously); a non-finite twist raises before anything is returned, and its
+    ``flag_host``). The call is dispatched first and the twist checked after it: where JAX's CPU
+    client runs the program asynchronously (larger objects: cloth 30 x 50, the dispatch returns
+    after 30 of the call's 110 us) the check overlaps it; small programs run on the calling
+    thread before the dispatch returns (rope 39: after 39 of 42 us), so there it follows the
+    call. A non-finite twist raises before anything is returned, and its
     result is dropped. A concrete JAX twist elsewhere (a GPU) is checked inside the same
     compiled call. Inside an outer ``jit``/``vmap`` the check steps aside.
     """
