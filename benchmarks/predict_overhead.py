@@ -17,7 +17,8 @@ of making the same prediction are sampled round-robin, every call blocked on its
   program itself (``jax.device_put(flag, jax.memory.Space.Host)`` inside the jit), so reading it
   waits for the program and nothing else (what :func:`dirigid_jax.predict` does where it can);
 - ``validated``: :func:`dirigid_jax.predict` with a JAX-array twist (shape checks, then the
-  value check: on the CPU NumPy reads the array in place while the call runs, elsewhere the flag);
+  value check: on the CPU NumPy reads the array in place after the call is dispatched, which
+  overlaps the call where it runs asynchronously (the cloth, not the rope); elsewhere the flag);
 - ``validated_numpy``: :func:`dirigid_jax.predict` with a NumPy twist (checked on the host, then
   transferred);
 - ``bare_fresh`` / ``validated_fresh``: ``bare`` and ``validated`` given a new JAX array on every
