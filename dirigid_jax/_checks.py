@@ -49,7 +49,7 @@ Dim = int | str
 
 # Arrays of up to this many values are checked for NaN/inf through Python floats, larger ones by
 # NumPy. On the CPU a small jitted call runs on the calling thread, and one NumPy ufunc dispatch
-# just before it cost the next call of a rope controller 24-40 us, against 4-17 us for Python
+# just before it cost the next call of a rope controller 34-40 us, against 5-17 us for Python
 # floats of 12-87 values; the two cross between 300 and 600 values (benchmarks/checks_overhead.py).
 SMALL_FINITE = 256
 
