@@ -413,6 +413,17 @@ def _host_flag_works(platform: str) -> bool:
         return False
 
 
+@functools.cache
+def _host_default() -> bool:
+    """Whether JAX's default backend here is the CPU (asked once, on the first validated call
+    with a JAX twist; the backend cannot change within a process). Then a concrete twist is read
+    by NumPy without asking where it lies: it lies in host memory unless the user has put it on
+    another platform's device by hand, and there NumPy's read is a transfer, still correct. It
+    saves the placement query (:func:`_placement`), several microseconds of a rope's call in
+    situ (``benchmarks/predict_overhead.py``)."""
+    return jax.default_backend() == "cpu"
+
+
 def _placement(x: Any) -> tuple[str, bool]:
     """The platform of a JAX array (the default backend's for an array over several devices)
     and whether the array lies whole on one CPU device, i.e. in host memory."""
@@ -436,11 +447,22 @@ _batch_predict_jit = jax.jit(_batched)
 _batch_predict_checked_jit = {flag: _checked(_batched, flag) for flag in (True, False)}
 
 
-def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any:
+def _run_checked(
+    name: str,
+    plain: Any,
+    checked: Any,
+    t: Any,
+    params: Any,
+    obj: Any,
+    state: Any,
+    obstacles: Any,
+    dt: Any,
+) -> Any:
     """Call the jitted core, raising ``ValueError`` for a non-finite concrete twist.
 
-    NumPy twists, and JAX twists that lie whole on a CPU device (so in host memory), are checked
-    on the host: NumPy reads a CPU array in place, which costs less than a second output of the
+    NumPy twists, and JAX twists in host memory (every twist where JAX's default backend is the
+    CPU, :func:`_host_default`; elsewhere one that lies whole on a CPU device) are checked on the
+    host: NumPy reads a CPU array in place, which costs less than a second output of the
     compiled call and its read-back (``benchmarks/predict_overhead.py``: ``validated`` against
     ``flag_host``). The call is dispatched first and the twist checked after it: where JAX's CPU
     client runs the program asynchronously (larger objects: cloth 30 x 50, the dispatch returns
@@ -448,26 +470,28 @@ def _run_checked(name: str, plain: Any, checked: Any, t: Any, *args: Any) -> Any
     thread before the dispatch returns (rope 39: after 39 of 42 us), so there it follows the
     call. A non-finite twist raises before anything is returned, and its
     result is dropped. A concrete JAX twist elsewhere (a GPU) is checked inside the same
-    compiled call. Inside an outer ``jit``/``vmap`` the check steps aside.
+    compiled call. Inside an outer ``jit``/``vmap`` the check steps aside. The arguments are
+    named, not packed (``*args``): on a rope's call of ~25 us every step of this path shows.
     """
-    params, obj, state, *rest = args
     if isinstance(t, np.ndarray):
-        out = plain(params, obj, state, t, *rest)
+        out = plain(params, obj, state, t, obstacles, dt)
         if not _checks.all_finite(t):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return out
     if isinstance(t, jax.core.Tracer):
-        return plain(params, obj, state, t, *rest)
-    platform, on_host = _placement(t)
+        return plain(params, obj, state, t, obstacles, dt)
+    on_host = _host_default()
+    if not on_host:
+        platform, on_host = _placement(t)
     if on_host:
-        # A CPU array already lies in host memory: NumPy reads it in place (~2-4 us for a twist),
-        # cheaper than a second output of the compiled call and its read-back.
-        out = plain(params, obj, state, t, *rest)
+        # In host memory NumPy reads the array in place (~2-4 us for a twist), cheaper than a
+        # second output of the compiled call and its read-back.
+        out = plain(params, obj, state, t, obstacles, dt)
         if not _checks.all_finite(np.asarray(t)):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return out
     host_flag = _host_flag_works(platform)
-    out, ok = checked[host_flag](params, obj, state, t, *rest)
+    out, ok = checked[host_flag](params, obj, state, t, obstacles, dt)
     if isinstance(ok, jax.core.Tracer):
         return out
     # Where the platform allows, the flag already lies in host memory (see _checked) and this

@@ -68,10 +68,12 @@ def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
     from dirigid_jax import models
 
     assert models._placement(jnp.zeros(2)) == ("cpu", True)  # the default path here
+    assert models._host_default()  # ... and without asking for the placement
     assert models._host_flag_works(jax.default_backend())  # the CPU could write the flag too
     calls = []
     if path != "in_place":
         placement = models._placement
+        monkeypatch.setattr(models, "_host_default", lambda: False)  # as on a GPU's backend
 
         def off_host(x):  # type: ignore[no-untyped-def]
             calls.append(x.shape)
