@@ -17,6 +17,7 @@ and the same results, fewer hand-offs; ``benchmarks/controller_time.py``).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -33,11 +34,20 @@ CPU_SEQUENTIAL_OPTIONS = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_O
 _REJECTED: list[bool] = []  # set once if this jaxlib rejects an option (then none is used)
 
 
+@functools.cache
+def _cpu_backend() -> bool:
+    """Whether JAX's default backend is the CPU (asked once, at the first call that needs it;
+    it cannot change within a process). A controller's call on a rope asks on every call, and
+    ``jax.default_backend()`` is a few hundred nanoseconds alone, several times that between
+    two compiled calls."""
+    return jax.default_backend() == "cpu"
+
+
 def cpu_options_apply() -> bool:
     """Whether the CPU compile options (:data:`CPU_COMPILE_OPTIONS`,
     :data:`CPU_SEQUENTIAL_OPTIONS`) are used: on the CPU backend, unless this jaxlib has rejected
     one of them."""
-    return jax.default_backend() == "cpu" and not _REJECTED
+    return _cpu_backend() and not _REJECTED
 
 
 def call_with_cpu_options(with_options: Any, default: Any, *args: Any) -> Any:

@@ -350,10 +350,13 @@ SEQUENTIAL_MAX_POINTS = 200
 _new_control_sequential = jax.jit(_new_control_core, compiler_options=CPU_SEQUENTIAL_OPTIONS)
 
 
-def _untraced(*args: Any) -> bool:
+def _untraced(state: ObjectState, *arrays: Any) -> bool:
     """No argument is traced: the call is not inside a caller's ``jit``/``vmap``/``grad``,
-    where a program of one's own (compile options) cannot be used."""
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
+    where a program of one's own (compile options) cannot be used. ``arrays``: the call's other
+    array arguments (or None). The state's three arrays are named rather than found by a walk
+    of the pytree, which cost a rope's call a few microseconds."""
+    leaves = (state.points, state.gripper_pos, state.gripper_rot, *arrays)
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves)
 
 
 def _split_applies(spec: NewControllerSpec, state: ObjectState, *args: Any) -> bool:
@@ -364,7 +367,7 @@ def _split_applies(spec: NewControllerSpec, state: ObjectState, *args: Any) -> b
         and p.shape[0] >= SPLIT_MIN_POINTS
         and p.dtype == np.float64
         and cpu_options_apply()  # two programs only where the second gets the options
-        and _untraced(state, args)
+        and _untraced(state, *args)
     )
 
 
@@ -373,7 +376,7 @@ def _sequential_applies(state: ObjectState, *args: Any) -> bool:
     return (
         state.points.shape[0] <= SEQUENTIAL_MAX_POINTS
         and cpu_options_apply()
-        and _untraced(state, args)
+        and _untraced(state, *args)
     )
 
 
