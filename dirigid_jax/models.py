@@ -506,13 +506,17 @@ def _run_checked(
 def _twist(name: str, twist: Any, num_grippers: int, batch: bool = False) -> Any:
     """Shape check (always) and reshape (6G,) -> (G, 6); values are checked by the caller."""
     lead = 1 if batch else 0
-    if (
-        not batch
-        and isinstance(twist, jax.Array)
-        and twist.shape == (num_grippers, 6)
-        and twist.dtype.kind == "f"
-    ):
-        return twist  # the common case, checked without building the messages below
+    if isinstance(twist, (np.ndarray, jax.Array)) and twist.dtype.kind == "f":
+        # The common case, a float array of the right shape (NumPy, JAX or traced), checked
+        # without building the messages below: on a rope's call of ~25 us the slow path cost
+        # a NumPy twist ~11 us in situ (``benchmarks/predict_overhead.py``).
+        shape = twist.shape
+        if (
+            shape == (num_grippers, 6)
+            if not batch
+            else (len(shape) == 3 and shape[0] > 0 and shape[1:] == (num_grippers, 6))
+        ):
+            return twist
     if twist is None or isinstance(twist, (str, bytes)):
         raise ValueError(f"{name}: expected an array of twists, got {twist!r}")
     t = twist if hasattr(twist, "shape") and hasattr(twist, "dtype") else np.asarray(twist)
