@@ -281,6 +281,24 @@ def test_a_rope_past_the_table_edge_is_flagged():
     assert "warning:vertex_contact_off_face" in obs.health.flags()
 
 
+def test_health_reports_each_new_mujoco_warning_once():
+    """MuJoCo counts warnings in mjData; an observation reports the ones new since the last,
+    by name and count, and a reset starts the counts again."""
+    s = _fresh("rope-accuracy")
+    still = np.zeros((1, 6))
+    assert s.step(still).health.warnings == {}
+    w = s.data.warning
+    w[int(mujoco.mjtWarning.mjWARN_BADQACC)].number += 2  # as MuJoCo's own increments would
+    w[int(mujoco.mjtWarning.mjWARN_CONTACTFULL)].number += 1
+    obs = s.step(still)
+    assert obs.health.warnings == {"mjWARN_BADQACC": 2, "mjWARN_CONTACTFULL": 1}
+    assert "warning:mjWARN_BADQACC" in obs.health.flags()
+    assert s.step(still).health.warnings == {}  # reported once
+    w[int(mujoco.mjtWarning.mjWARN_BADQACC)].number += 1
+    s.reset()  # the counts start again: nothing from before the reset is reported
+    assert s.step(still).health.warnings == {}
+
+
 @pytest.mark.parametrize(
     "index, match",
     [

@@ -18,6 +18,7 @@ accumulate: every step corrects the whole pose error.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -203,6 +204,9 @@ class ArmIK:
             task = mink.FrameTask(site, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0)
             self.tasks.append(task)
             link_geoms.append(geoms[1:6])  # not the base link (on its pedestal) nor the hand
+        # A joint within 1 mrad of its range's end is flagged as at its limit.
+        self._lo_flag = [lo + 1e-3 for lo in self._lo]
+        self._hi_flag = [hi - 1e-3 for hi in self._hi]
         self.posture = mink.PostureTask(m, cost=posture_cost)
         self.posture.set_target(self.configuration.q.copy())
         speed = {
@@ -296,13 +300,15 @@ class ArmIK:
             self.configuration.integrate_inplace(vel, h)
         qs = self.q()
         poses = self.fk(qs)
-        err = max(
-            max(float(np.linalg.norm(p - tp)), 0.1 * float(np.linalg.norm(_rotation_error(tr, r))))
-            for (p, r), (tp, tr) in zip(poses, targets, strict=True)
-        )
+        # Every control step on 3- and 7-vectors: norms as square roots of dot products and
+        # array methods rather than NumPy's functions (the same numbers, fewer calls).
+        err = 0.0
+        for (p, r), (tp, tr) in zip(poses, targets, strict=True):
+            d, e = p - tp, _rotation_error(tr, r)
+            err = max(err, math.sqrt(d @ d), 0.1 * math.sqrt(e @ e))
         at_limit = [
-            bool(np.any((qa <= lo + 1e-3) | (qa >= hi - 1e-3)))
-            for qa, lo, hi in zip(qs, self._lo, self._hi, strict=True)
+            bool(((qa <= lo) | (qa >= hi)).any())
+            for qa, lo, hi in zip(qs, self._lo_flag, self._hi_flag, strict=True)
         ]
         return qs, {"pose_error": err, "at_joint_limit": at_limit}
 

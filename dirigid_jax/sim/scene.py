@@ -655,30 +655,40 @@ class Scene:
             health=self._health(points, pos, rot),
         )
 
-    def _warning_counts(self) -> np.ndarray:
-        return np.asarray(self.data.warning.number).copy()
+    def _warning_counts(self) -> list[int]:
+        return self.data.warning.number.tolist()
 
     def stretch_ratio(self, points: np.ndarray) -> float:
         """Eq. 11 for this object. A rope's rest distances are arc lengths, so by the triangle
         inequality the largest pair ratio is attained by an edge: O(P) instead of O(P^2)."""
         if isinstance(self.spec_object, RopeSpec):
-            seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-            return float(seg.max() / self.spec_object.spacing)
+            # The longest edge, as sqrt of the largest squared length: the same number as the
+            # largest norm (sqrt is monotone and correctly rounded), in fewer NumPy calls (this
+            # runs every control step, where each call on tiny arrays costs microseconds).
+            d = points[1:] - points[:-1]
+            return float(np.sqrt((d * d).sum(axis=1).max()) / self.spec_object.spacing)
         return float(self._gamma_fn(jnp.asarray(points), self._rest_j))
 
     def _health(self, points: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> Health:
+        # Every control step, on small arrays: written with few NumPy calls, each giving the
+        # same numbers as the plain form (a norm's maximum as the square root of the largest
+        # squared norm; warnings compared as Python ints).
         gamma = self.stretch_ratio(points)
         owner = self._held_owner
         want = pos[owner] + np.einsum("nj,nij->ni", self._held_offsets_all, rot[owner])
-        gap = np.linalg.norm(points[self._held_all] - want, axis=1)
-        err = float(gap.max()) if gap.size else 0.0
-        dist = _min_distance(self._obstacles_np, pos)
-        pen = -dist  # > 0: the gripper centre is inside an obstacle
-        counts = self._warning_counts()
-        new = counts - self._warnings
-        self._warnings = counts
+        gap = points[self._held_all] - want
+        err = float(np.sqrt((gap * gap).sum(axis=1).max())) if gap.size else 0.0
+        pen = -_min_distance(self._obstacles_np, pos)  # > 0: the gripper centre is inside
+        counts = self.data.warning.number.tolist()
+        warned: dict[str, int] = {}
+        if counts != self._warnings:
+            warned = {
+                _WARNING_NAMES.get(i, str(i)): c - c0
+                for i, (c, c0) in enumerate(zip(counts, self._warnings, strict=True))
+                if c != c0
+            }
+            self._warnings = counts
         extra = self._last_health_extra
-        warned = {_WARNING_NAMES.get(int(i), str(i)): int(new[i]) for i in np.flatnonzero(new)}
         if self._vc_np:
             off = _off_face(self._vc_np, points, self._vc_reach)
             if off:
@@ -689,7 +699,7 @@ class Scene:
             gripper_penetration=pen,
             warnings=warned,
             tear=gamma > self.tear_ratio,
-            impossible=bool(np.any(pen > 0)),
+            impossible=bool((pen > 0).any()),
             clipped=bool(extra.get("clipped", False)),
             ik_error=float(extra.get("ik_error", 0.0)),
         )
@@ -723,11 +733,12 @@ class Scene:
             raise ValueError(
                 f"twist: expected shape (G, 6) = ({self.num_grippers}, 6), got {t.shape}"
             )
-        if not np.all(np.isfinite(t)):
+        if not np.isfinite(t).all():
             raise ValueError("twist: expected finite values, found NaN or inf")
-        lin = np.linalg.norm(t[:, :3], axis=1)
-        ang = np.linalg.norm(t[:, 3:], axis=1)
-        if np.any(lin > MAX_LINEAR_SPEED) or np.any(ang > MAX_ANGULAR_SPEED):
+        v, w = t[:, :3], t[:, 3:]
+        lin = np.sqrt((v * v).sum(axis=1))  # the norms, in fewer NumPy calls (every step)
+        ang = np.sqrt((w * w).sum(axis=1))
+        if (lin > MAX_LINEAR_SPEED).any() or (ang > MAX_ANGULAR_SPEED).any():
             raise ValueError(
                 f"twist: linear speed {lin.max():.3g} m/s / angular {ang.max():.3g} rad/s exceeds "
                 f"the scene's bound ({MAX_LINEAR_SPEED} m/s, {MAX_ANGULAR_SPEED} rad/s)"
@@ -949,16 +960,19 @@ def _off_face(prims: tuple[_NumpyPrimitive, ...], x: np.ndarray, reach: float) -
             continue  # a plane has no edge
         f = p.f
         local = (x - f["center"]) @ f["rotation"]
-        outside = np.any(np.abs(local[:, :2]) > f["half_extents"][:2], axis=1)
-        if outside.any():  # the common case, every point over the face, stops here
-            count += int(np.sum(_sdf_numpy(p, x[outside]) < reach))
+        beyond = np.abs(local[:, :2]) > f["half_extents"][:2]
+        if beyond.any():  # the common case, every point over the face, stops here
+            outside = beyond.any(axis=1)
+            count += int((_sdf_numpy(p, x[outside]) < reach).sum())
     return count
 
 
 def _min_distance(prims: tuple[_NumpyPrimitive, ...], x: np.ndarray) -> np.ndarray:
     """Signed distance (m) of each point (N, 3) to the nearest obstacle (NumPy; inf if none)."""
-    out = np.full(len(x), np.inf)
-    for p in prims:
+    if not prims:
+        return np.full(len(x), np.inf)
+    out = _sdf_numpy(prims[0], x)
+    for p in prims[1:]:
         out = np.minimum(out, _sdf_numpy(p, x))
     return out
 
@@ -973,7 +987,8 @@ def _sdf_numpy(p: _NumpyPrimitive, x: np.ndarray) -> np.ndarray:
     if p.kind is ob.Box:
         local = (x - f["center"]) @ f["rotation"]
         q = np.abs(local) - f["half_extents"]
-        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+        qp = np.maximum(q, 0.0)
+        return np.sqrt((qp * qp).sum(axis=1)) + np.minimum(q.max(axis=1), 0.0)
     if p.kind is ob.Capsule:
         a, b = f["a"], f["b"]
         w = b - a
