@@ -26,6 +26,7 @@ __all__ = [
     "SCREEN_MIN_POINTS",
     "SOFT_STRETCH_TEMPERATURE",
     "GraspGeometry",
+    "PlanarBound",
     "StretchScreen",
     "StretchingPairs",
     "check_pairs",
@@ -36,6 +37,9 @@ __all__ = [
     "grasp_from_radius",
     "grasp_geometry",
     "mesh_rest_distances",
+    "planar_bound",
+    "planar_edge_ratio",
+    "planar_sigma_max",
     "rope_edges",
     "rope_rest_positions",
     "soft_stretch_ratio",
@@ -364,14 +368,133 @@ _U32 = 2.0**-24
 SCREEN_MIN_POINTS = 256
 
 
+# Relative rest-distance error allowed in a flat object's recovered rest plane, and the margin
+# by which the planar bound must clear gamma_s (covering float64 rounding of the bound itself,
+# a few 1e-13 relative for a cloth 50 m from the origin: see PlanarBound).
+PLANAR_REST_TOLERANCE = 1e-10
+PLANAR_MARGIN = 1e-8
+
+
+@pytree_dataclass
+class PlanarBound:
+    """A flat object's rest shape as triangles, for bounding Eq. 11's gamma from O(P) work
+    (:func:`stretch_exceeds_core`; made by :func:`planar_bound`).
+
+    Where every rest distance is the straight-line distance of points lying in one plane (a
+    cloth's flat rest sheet), triangulate those rest points (Delaunay: the triangles cover their
+    convex hull) and map each triangle linearly onto the current points. The straight rest
+    segment between any two points i, j lies in the hull and is carried onto a curve from p_i to
+    p_j, each piece stretched by at most its triangle's largest singular value sigma_T; so
+    ``|p_i - p_j| <= max_T sigma_T * rest[i, j]`` (within the recovery tolerance), and
+    ``max_T sigma_T <= gamma_s`` proves ``gamma <= gamma_s``. Conversely one triangle edge whose
+    ratio exceeds gamma_s proves ``gamma > gamma_s``.
+    """
+
+    triangles: Int[Array, "T 3"]
+    rest_inverse: Float[Array, "T 2 2"]  # inverse of [r_b - r_a, r_c - r_a] in the rest plane
+    edges: Int[Array, "E 2"]
+    edge_rest: Float[Array, " E"]  # the edges' rest distances, from the matrix itself
+
+
+def _rest_plane(r: np.ndarray) -> np.ndarray | None:
+    """Planar coordinates (P, 2) reproducing every rest distance within
+    ``PLANAR_REST_TOLERANCE`` relative, or None (a rope, a curved or non-Euclidean rest shape).
+    Trilateration from three anchors far apart (the last one's coordinate found linearly, with no
+    square root near zero), then every pair checked."""
+    a = 0
+    b = int(np.argmax(r[a]))
+    dab = r[a, b]
+    if not dab > 0:
+        return None
+    x = (r[a] ** 2 - r[b] ** 2 + dab**2) / (2.0 * dab)
+    h = r[a] ** 2 - x**2
+    c = int(np.argmax(h))  # the point farthest from the line ab
+    if not h[c] > (1e-6 * dab) ** 2:
+        return None  # (nearly) collinear: no plane to recover
+    yc = np.sqrt(h[c])
+    y = (r[a] ** 2 - r[c] ** 2 - 2.0 * x * x[c] + x[c] ** 2 + yc**2) / (2.0 * yc)
+    q = np.stack([x, y], axis=1)
+    d = np.sqrt(np.sum((q[:, None, :] - q[None, :, :]) ** 2, axis=-1))
+    off = r > 0
+    if not np.all(np.abs(d[off] - r[off]) <= PLANAR_REST_TOLERANCE * r[off]):
+        return None
+    return q
+
+
+def planar_bound(rest_distances: Any) -> PlanarBound | None:
+    """A :class:`PlanarBound` of ``rest_distances`` (float64), or None where they are not the
+    distances of points in a plane (within ``PLANAR_REST_TOLERANCE``) or do not triangulate."""
+    from scipy.spatial import Delaunay, QhullError
+
+    r = np.asarray(rest_distances, dtype=np.float64)
+    q = _rest_plane(r)
+    if q is None:
+        return None
+    try:
+        tri = np.asarray(Delaunay(q).simplices, dtype=np.int64)
+    except QhullError:
+        return None
+    e1 = q[tri[:, 1]] - q[tri[:, 0]]
+    e2 = q[tri[:, 2]] - q[tri[:, 0]]
+    area2 = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    scale = float(r.max())
+    tri = tri[area2 > 1e-12 * scale**2]  # slivers cover no area (a segment on one lies on others)
+    if len(tri) == 0:
+        return None
+    m = np.stack([q[tri[:, 1]] - q[tri[:, 0]], q[tri[:, 2]] - q[tri[:, 0]]], axis=-1)  # (T, 2, 2)
+    edges = np.unique(
+        np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [0, 2]]]), 1), axis=0
+    )
+    return PlanarBound(
+        triangles=jnp.asarray(tri),
+        rest_inverse=jnp.asarray(np.linalg.inv(m)),
+        edges=jnp.asarray(edges),
+        edge_rest=jnp.asarray(r[edges[:, 0], edges[:, 1]]),
+    )
+
+
+def _rows(p: Array, idx: Array) -> Array:
+    """``p[idx]`` for indices known to lie in range (the bound's own): ``jnp.take``'s "fill"
+    gather, which XLA's CPU backend ran 2.8x faster than indexing's clamped one (P = 1 500,
+    2 842 rows; measured)."""
+    return jnp.take(p, idx, axis=0, mode="fill")
+
+
+def planar_sigma_max(points: Float[Array, "P 3"], bound: PlanarBound) -> Float[Array, ""]:
+    """max over the triangles of the largest singular value of the linear map from the rest
+    triangle onto the current one (pure; see :class:`PlanarBound`). Written elementwise: XLA's
+    CPU batched 3 x 2 by 2 x 2 products cost several times the rest of the bound."""
+    p, _ = _centred(points)
+    t = bound.triangles
+    pa = _rows(p, t[:, 0])
+    u, v = _rows(p, t[:, 1]) - pa, _rows(p, t[:, 2]) - pa  # (T, 3): current edges from vertex a
+    m = bound.rest_inverse.astype(p.dtype)
+    f0 = u * m[:, 0, 0, None] + v * m[:, 1, 0, None]  # F = [u v] M, column by column
+    f1 = u * m[:, 0, 1, None] + v * m[:, 1, 1, None]
+    c11 = jnp.sum(f0 * f0, axis=1)
+    c22 = jnp.sum(f1 * f1, axis=1)
+    c12 = jnp.sum(f0 * f1, axis=1)
+    lam = 0.5 * (c11 + c22 + jnp.sqrt((c11 - c22) ** 2 + 4.0 * c12**2))  # F^T F's largest
+    return jnp.sqrt(jnp.max(lam))
+
+
+def planar_edge_ratio(points: Float[Array, "P 3"], bound: PlanarBound) -> Float[Array, ""]:
+    """The largest |p_i - p_j| / rest[i, j] over the triangles' edges (pure)."""
+    p = jnp.asarray(points)
+    d = _rows(p, bound.edges[:, 0]) - _rows(p, bound.edges[:, 1])
+    return jnp.sqrt(jnp.max(jnp.sum(d * d, axis=1) / bound.edge_rest.astype(p.dtype) ** 2))
+
+
 @pytree_dataclass
 class StretchScreen:
     """The squared rest distances in float32, for deciding Eq. 11's ``gamma > gamma_s`` from
     half the memory (:func:`stretch_exceeds_core`); made from the object's float64 rest
-    distances by :func:`stretch_screen`, and only valid beside them."""
+    distances by :func:`stretch_screen`, and only valid beside them. For a flat object also its
+    :class:`PlanarBound`, which decides most states from O(P) work before the screen runs."""
 
     rest_squared: Float[Array, "P P"]  # float32
     rest_squared_max: Float[Array, ""]  # float64, the largest entry before rounding
+    planar: PlanarBound | None = None
 
 
 def stretch_screen(rest_distances: Any) -> StretchScreen | None:
@@ -390,6 +513,7 @@ def stretch_screen(rest_distances: Any) -> StretchScreen | None:
     return StretchScreen(
         rest_squared=jnp.asarray(r2.astype(np.float32)),
         rest_squared_max=jnp.asarray(r2.max(), jnp.float64),
+        planar=planar_bound(r),
     )
 
 
@@ -437,12 +561,25 @@ def stretch_exceeds_core(
     0.5 ms on the CPU (measured). Under ``vmap`` over states the condition is batched and both
     run.
     """
-    m, delta = _screen_margin(points, screen, gamma_s)
-    return jax.lax.cond(
-        jnp.abs(m) <= delta,
-        lambda: stretch_ratio_core(points, rest_distances) > gamma_s,
-        lambda: m > 0,
+
+    def screened() -> Bool[Array, ""]:
+        m, delta = _screen_margin(points, screen, gamma_s)
+        return jax.lax.cond(
+            jnp.abs(m) <= delta,
+            lambda: stretch_ratio_core(points, rest_distances) > gamma_s,
+            lambda: m > 0,
+        )
+
+    if screen.planar is None:
+        return screened()
+    # A flat object: the planar bound proves gamma <= gamma_s, or one edge proves gamma >
+    # gamma_s, each with a margin far above its rounding; between the two the screen decides.
+    g = float(gamma_s)
+    slack = planar_sigma_max(points, screen.planar) <= g / (
+        1.0 + PLANAR_REST_TOLERANCE + PLANAR_MARGIN
     )
+    stretched = planar_edge_ratio(points, screen.planar) > g * (1.0 + PLANAR_MARGIN)
+    return jax.lax.cond(slack | stretched, lambda: stretched, screened)
 
 
 _stretch_ratio_jit = jax.jit(stretch_ratio_core, static_argnames=("chunk",))

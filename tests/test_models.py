@@ -236,6 +236,102 @@ def test_stretch_screen_decides_as_the_exact_test_and_falls_back_near_the_thresh
     assert decided >= 12 and fallback >= 12  # both ways of deciding ran
 
 
+def _deformed_cloths(rest_pos, rng):
+    """Current shapes of a flat cloth: scaled, jittered, folded over, bent far from the origin."""
+    mid = np.median(rest_pos[:, 0])
+    for kind in range(4):
+        for _ in range(3):
+            p = rest_pos.copy()
+            if kind == 0:
+                p = p * rng.uniform(0.8, 1.3, 3)
+            elif kind == 1:
+                p = p + 0.01 * rng.standard_normal(p.shape)
+            elif kind == 2:  # half of it folded up by 90 degrees about x = mid
+                m = p[:, 0] > mid
+                p[m, 2], p[m, 0] = p[m, 0] - mid, mid
+                p = p + 1e-4 * rng.standard_normal(p.shape)
+            else:
+                p = p + 0.02 * np.sin(7.0 * p[:, [1, 0, 0]] + rng.uniform(0, 6, 3)) + 50.0
+            yield p
+
+
+def test_planar_bound_bounds_gamma_and_decides_as_the_exact_test():
+    """For a flat cloth the largest triangle stretch bounds Eq. 11's gamma from above and the
+    largest edge ratio from below (on folded and far-off shapes too); the screen built on them
+    answers gamma > gamma_s exactly as the exact test, deciding by the bound where it clears
+    gamma_s and by the float32 screen in between."""
+    from dirigid_jax.geometry import (
+        PLANAR_MARGIN,
+        PLANAR_REST_TOLERANCE,
+        planar_edge_ratio,
+        planar_sigma_max,
+        stretch_exceeds_core,
+        stretch_ratio_core,
+        stretch_screen,
+    )
+
+    rest_pos, rest = _cloth_400()
+    screen = stretch_screen(rest)
+    assert screen is not None and screen.planar is not None
+    exceeds = jax.jit(stretch_exceeds_core, static_argnums=3)
+    rng = np.random.default_rng(11)
+    paths = {"slack": 0, "stretched": 0, "screen": 0}
+    for pts in _deformed_cloths(rest_pos, rng):
+        p, r = jnp.asarray(pts), jnp.asarray(rest)
+        gamma = float(stretch_ratio_core(p, r))
+        sigma = float(planar_sigma_max(p, screen.planar))
+        edge = float(planar_edge_ratio(p, screen.planar))
+        # A plain NumPy maximum over all pairs, against both bounds.
+        d = np.sqrt(np.sum((pts[:, None] - pts[None]) ** 2, axis=-1))
+        plain = np.max(d[rest > 0] / rest[rest > 0])
+        assert plain == pytest.approx(gamma, rel=1e-12)
+        assert edge <= gamma * (1 + 1e-12) and gamma <= sigma * (1 + PLANAR_REST_TOLERANCE + 1e-12)
+        for gamma_s in (
+            0.9 * gamma,
+            gamma * (1 - 1e-9),
+            gamma * (1 + 1e-9),
+            0.5 * (gamma + sigma),
+            1.1 * sigma,
+        ):
+            got = bool(exceeds(p, r, screen, gamma_s))
+            assert got == (gamma > gamma_s)
+            if sigma <= gamma_s / (1 + PLANAR_REST_TOLERANCE + PLANAR_MARGIN):
+                paths["slack"] += 1
+            elif edge > gamma_s * (1 + PLANAR_MARGIN):
+                paths["stretched"] += 1
+            else:
+                paths["screen"] += 1
+    assert min(paths.values()) >= 5, paths  # every way of deciding ran
+    # Under vmap over states (the condition batched: both ways run) the same answers.
+    states = jnp.asarray(np.stack([rest_pos * 1.1, rest_pos * 0.95]))
+    got = jax.vmap(lambda q: stretch_exceeds_core(q, jnp.asarray(rest), screen, 1.05))(states)
+    assert got.tolist() == [True, False]
+
+
+def test_planar_bound_only_for_flat_rest_distances():
+    from dirigid_jax.geometry import mesh_rest_distances, planar_bound
+
+    rest_pos, rest = _cloth_400()
+    assert planar_bound(rest) is not None
+    rope = np.abs(np.arange(300.0)[:, None] - np.arange(300.0)[None]) * 0.02
+    assert planar_bound(rope) is None  # collinear: no plane
+    ang = np.linspace(0.0, np.pi, 20)  # the 20 x 20 sheet rolled onto a half cylinder
+    curved = np.stack(
+        [
+            np.repeat(0.1 * np.cos(ang), 20),
+            np.repeat(0.1 * np.sin(ang), 20),
+            np.tile(np.linspace(0, 0.4, 20), 20),
+        ],
+        axis=1,
+    )
+    assert planar_bound(np.asarray(dj.euclidean_rest_distances(curved))) is None
+    geodesic = np.asarray(mesh_rest_distances(rest_pos, dj.cloth_edges(20, 20)))
+    assert planar_bound(geodesic) is None  # along the mesh edges: longer than straight lines
+    u = np.triu(np.random.default_rng(2).random(rest.shape), 1)
+    noisy = rest * (1.0 + 1e-6 * (u + u.T))  # symmetric, off by up to 1e-6: not a flat sheet
+    assert planar_bound(noisy) is None
+
+
 def test_stretch_screen_only_where_it_applies():
     from dirigid_jax.geometry import stretch_screen
 
