@@ -413,12 +413,12 @@ def _rest_plane(r: np.ndarray) -> np.ndarray | None:
         return None  # (nearly) collinear: no plane to recover
     yc = np.sqrt(h[c])
     y = (r[a] ** 2 - r[c] ** 2 - 2.0 * x * x[c] + x[c] ** 2 + yc**2) / (2.0 * yc)
-    q = np.stack([x, y], axis=1)
-    d = np.sqrt(np.sum((q[:, None, :] - q[None, :, :]) ** 2, axis=-1))
+    d2 = np.subtract.outer(x, x) ** 2  # (P, P) at a time: two such arrays at most
+    d2 += np.subtract.outer(y, y) ** 2
     off = r > 0
-    if not np.all(np.abs(d[off] - r[off]) <= PLANAR_REST_TOLERANCE * r[off]):
+    if not np.all(np.abs(np.sqrt(d2[off]) - r[off]) <= PLANAR_REST_TOLERANCE * r[off]):
         return None
-    return q
+    return np.stack([x, y], axis=1)
 
 
 def planar_bound(rest_distances: Any) -> PlanarBound | None:
