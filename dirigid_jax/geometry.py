@@ -406,13 +406,14 @@ def _rest_plane(r: np.ndarray) -> np.ndarray | None:
     dab = r[a, b]
     if not dab > 0:
         return None
-    x = (r[a] ** 2 - r[b] ** 2 + dab**2) / (2.0 * dab)
-    h = r[a] ** 2 - x**2
+    ra2 = r[a] ** 2
+    x = (ra2 - r[b] ** 2 + dab**2) / (2.0 * dab)
+    h = ra2 - x**2
     c = int(np.argmax(h))  # the point farthest from the line ab
     if not h[c] > (1e-6 * dab) ** 2:
         return None  # (nearly) collinear: no plane to recover
     yc = np.sqrt(h[c])
-    y = (r[a] ** 2 - r[c] ** 2 - 2.0 * x * x[c] + x[c] ** 2 + yc**2) / (2.0 * yc)
+    y = (ra2 - r[c] ** 2 - 2.0 * x * x[c] + x[c] ** 2 + yc**2) / (2.0 * yc)
     d2 = np.subtract.outer(x, x) ** 2  # (P, P) at a time: two such arrays at most
     d2 += np.subtract.outer(y, y) ** 2
     off = r > 0
@@ -434,14 +435,11 @@ def planar_bound(rest_distances: Any) -> PlanarBound | None:
         tri = np.asarray(Delaunay(q).simplices, dtype=np.int64)
     except QhullError:
         return None
-    e1 = q[tri[:, 1]] - q[tri[:, 0]]
-    e2 = q[tri[:, 2]] - q[tri[:, 0]]
-    area2 = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    scale = float(r.max())
-    tri = tri[area2 > 1e-12 * scale**2]  # slivers cover no area (a segment on one lies on others)
+    m = np.stack([q[tri[:, 1]] - q[tri[:, 0]], q[tri[:, 2]] - q[tri[:, 0]]], axis=-1)  # (T, 2, 2)
+    keep = np.abs(np.linalg.det(m)) > 1e-12 * float(r.max()) ** 2
+    tri, m = tri[keep], m[keep]  # slivers cover no area (a segment on one lies on others)
     if len(tri) == 0:
         return None
-    m = np.stack([q[tri[:, 1]] - q[tri[:, 0]], q[tri[:, 2]] - q[tri[:, 0]]], axis=-1)  # (T, 2, 2)
     edges = np.unique(
         np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [0, 2]]]), 1), axis=0
     )
@@ -552,14 +550,16 @@ def stretch_exceeds_core(
     screen: StretchScreen,
     gamma_s: float,
 ) -> Bool[Array, ""]:
-    """``stretch_ratio_core(points, rest_distances) > gamma_s``, the same answer from half the
-    memory where float32 decides it (pure, no checks; ``gamma_s`` static).
+    """``stretch_ratio_core(points, rest_distances) > gamma_s``, the same answer from O(P) work
+    where the screen's planar bounds decide it, else from half the memory where float32 decides
+    it (pure, no checks; ``gamma_s`` static).
 
-    The float32 margin of :func:`_screen_margin` decides wherever it lies farther than its
-    rounding bound from zero; within it (a pair within about 1e-5 of ``gamma_s``'s ratio) the
-    exact float64 test runs instead, through ``lax.cond``. The cloth 30 x 50's test 1.0 ->
-    0.5 ms on the CPU (measured). Under ``vmap`` over states the condition is batched and both
-    run.
+    A flat object's :class:`PlanarBound` decides first wherever its bounds clear ``gamma_s``
+    (cloth 30 x 50: 0.23 against 0.68 ms for the screen alone, measured). Otherwise the float32
+    margin of :func:`_screen_margin` decides wherever it lies farther than its rounding bound
+    from zero; within it (a pair within about 1e-5 of ``gamma_s``'s ratio) the exact float64
+    test runs instead, through ``lax.cond``. Under ``vmap`` over states the conditions are
+    batched and every branch runs.
     """
 
     def screened() -> Bool[Array, ""]:

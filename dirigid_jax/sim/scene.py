@@ -679,7 +679,7 @@ class Scene:
         gap = points[self._held_all] - want
         err = float(np.sqrt((gap * gap).sum(axis=1).max())) if gap.size else 0.0
         pen = -_min_distance(self._obstacles_np, pos)  # > 0: the gripper centre is inside
-        counts = self.data.warning.number.tolist()
+        counts = self._warning_counts()
         warned: dict[str, int] = {}
         if counts != self._warnings:
             warned = {
