@@ -576,6 +576,42 @@ def check_state(obj: Any, state: Any) -> None:
         )
 
 
+def _plain_host_call(
+    params: Any, obj: Any, state: Any, twist: Any, obstacles: Any, dt: Any
+) -> bool:
+    """Whether :func:`predict`'s arguments are the common case that every check of the general
+    path would pass unchanged: a model, an object and a state of matching shapes, a concrete
+    float JAX twist of shape (G, 6) in host memory (JAX's default backend the CPU,
+    :func:`_host_default`), no obstacles and a positive finite Python float ``dt``. Then only
+    the twist's values remain to be checked (after the call is dispatched, as
+    :func:`_run_checked` does). One function of plain comparisons instead of five checks: on a
+    rope's call of ~25 us, run right after the compiled program has had the caches, the general
+    path's calls cost ~6 us more (``benchmarks/predict_overhead.py``)."""
+    if not (
+        obstacles is None
+        and type(dt) is float
+        and 0.0 < dt < _INF
+        and isinstance(params, (DirectionalRigidity, DiminishingRigidity))
+        and type(obj) is DeformableObject
+        and type(state) is ObjectState
+        and isinstance(twist, jax.Array)
+        and not isinstance(twist, jax.core.Tracer)
+        and twist.dtype.kind == "f"
+    ):
+        return False
+    num_p, num_g = obj.rest_distances.shape[0], obj.grasp.shape[0]
+    return (
+        twist.shape == (num_g, 6)
+        and state.points.shape == (num_p, 3)
+        and state.gripper_pos.shape == (num_g, 3)
+        and state.gripper_rot.shape == (num_g, 3, 3)
+        and _host_default()
+    )
+
+
+_INF = float("inf")
+
+
 def predict(
     params: Model,
     obj: DeformableObject,
@@ -601,6 +637,11 @@ def predict(
         ``jax.vmap`` (over any array argument) and ``jax.grad``; value checks (NaN, inf) run
         when the twist is concrete and step aside when it is traced.
     """
+    if _plain_host_call(params, obj, state, twist, obstacles, dt):
+        out = _predict_jit(params, obj, state, twist, None, dt)
+        if not _checks.all_finite(np.asarray(twist)):
+            raise ValueError("twist: expected finite values, found NaN or inf")
+        return out
     _check_model(params)
     check_state(obj, state)
     t = _twist("twist", twist, obj.grasp.shape[0])

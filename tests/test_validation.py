@@ -102,6 +102,63 @@ def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
     assert len(calls) == (0 if path == "in_place" else 3)  # the forced path was taken
 
 
+def test_predict_plain_host_call_is_taken_only_where_the_general_path_changes_nothing(rope):
+    """predict's shortcut (:func:`models._plain_host_call`) takes exactly the common case -- a
+    concrete float JAX twist of shape (G, 6) on the CPU backend, no obstacles, a positive finite
+    Python float dt, shapes that match -- and gives the general path's answer to the bit; every
+    other input goes the general way (and its errors), NaN and inf raise either way."""
+    pts, rest, grasp, pos, rot = rope
+    obj = dj.DeformableObject.create(rest, grasp)
+    state = dj.ObjectState.create(pts, pos, rot)
+    params = dj.DirectionalRigidity()
+    tw = jnp.asarray(np.full((2, 6), 0.01))
+    plain = models._plain_host_call
+    assert plain(params, obj, state, tw, None, 0.01)
+    assert plain(dj.DiminishingRigidity(), obj, state, tw.astype(jnp.float32), None, 1e-9)
+    general = models._run_checked(
+        "twist",
+        models._predict_jit,
+        models._predict_checked_jit,
+        tw,
+        params,
+        obj,
+        state,
+        None,
+        0.01,
+    )
+    np.testing.assert_array_equal(np.asarray(dj.predict(params, obj, state, tw)), general)
+    other = dj.ObjectState.create(pts[:-1], pos, rot)
+    sphere = dj.obstacles.Sphere(center=np.zeros(3), radius=0.1)
+    declined = [
+        (params, obj, state, np.asarray(tw), None, 0.01),  # NumPy twist
+        (params, obj, state, tw.reshape(12), None, 0.01),  # (6G,)
+        (params, obj, state, tw.astype(jnp.int32), None, 0.01),  # integer
+        (params, obj, state, tw[:1], None, 0.01),  # one gripper short
+        (params, obj, state, tw, sphere, 0.01),  # obstacles
+        (params, obj, state, tw, None, 1),  # int dt
+        (params, obj, state, tw, None, np.float64(0.01)),  # NumPy dt
+        (params, obj, state, tw, None, 0.0),
+        (params, obj, state, tw, None, float("inf")),
+        (params, obj, state, tw, None, float("nan")),
+        (params, obj, other, tw, None, 0.01),  # state of another object
+        (None, obj, state, tw, None, 0.01),
+        (params, None, state, tw, None, 0.01),
+        (params, obj, None, tw, None, 0.01),
+    ]
+    for args in declined:
+        assert not plain(*args)
+    seen = []
+    jax.jit(lambda t: seen.append(plain(params, obj, state, t, None, 0.01)) or t)(tw)
+    assert seen == [False]  # a tracer
+    with pytest.raises(ValueError, match=r"state\.points: expected shape"):
+        dj.predict(params, obj, other, tw)
+    with pytest.raises(ValueError, match="dt"):
+        dj.predict(params, obj, state, tw, dt=float("nan"))
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="twist: expected finite"):
+            dj.predict(params, obj, state, tw.at[1, 5].set(bad))
+
+
 def test_finite_check_agrees_on_both_sides_of_its_size_switch():
     """Up to SMALL_FINITE values the checks go through Python floats, past it through NumPy;
     both forms find NaN and inf (or a negative value) anywhere (first, last, inside a 2-D
