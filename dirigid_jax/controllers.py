@@ -65,7 +65,13 @@ from dirigid_jax.models import (
     diminishing_jacobian_of,
     reach_bound,
 )
-from dirigid_jax.obstacles import as_primitives, component_point_terms, distance_and_normal
+from dirigid_jax.obstacles import (
+    NearPoints,
+    as_primitives,
+    component_point_terms,
+    distance_and_normal,
+    near_points,
+)
 from dirigid_jax.optimize import OptimizerSettings, projected_gradient
 from dirigid_jax.options import Backend, resolve
 from dirigid_jax.projection import FEASIBILITY_TOL, LOOP_PROJECTOR, project_in_jit
@@ -157,10 +163,11 @@ def _objective2_t(
     x: Array,
     point_terms: tuple[Array, ...] | None = None,
     may_touch: Array | None = None,
+    near: NearPoints | None = None,
 ) -> Array:
     """e(x)^2 on component-major (3, P) arrays: the transposes of the points and the desired
-    velocities, and the points' obstacle terms of Eq. 9, made once per call by
-    :func:`new_control`, outside its loops."""
+    velocities, and the points' obstacle terms of Eq. 9 and those near an obstacle, made once
+    per call by :func:`new_control`, outside its loops."""
     pdot_t = component_predict(
         spec.params,
         spec.obj,
@@ -171,6 +178,7 @@ def _objective2_t(
         points_t,
         point_terms,
         may_touch,
+        near,
     )
     return jnp.sum(weights * jnp.sum((pdot_t - desired_t) ** 2, axis=0))
 
@@ -184,22 +192,23 @@ def loop_objective2(
 ) -> Callable[[Array], Array]:
     """``x -> e(x)^2`` as :func:`new_control`'s search evaluates it (inputs already cast to the
     points' dtype): what depends on the state only is made here, once, outside the loops -- the
-    transposes of the points and the desired velocities, the points' Eq. 9 terms, and whether
-    any point can reach an obstacle within ``dt`` under a twist of the velocity ball of
-    ``radius`` (where none can, Eq. 9 is skipped, exactly). The same values as
-    :func:`controller_objective` squared, for every ``x`` in that ball."""
+    transposes of the points and the desired velocities, the points' Eq. 9 terms, and which
+    points can reach an obstacle within ``dt`` under a twist of the velocity ball of ``radius``
+    (:func:`~dirigid_jax.obstacles.near_points`: Eq. 9 runs on those alone, none if none can,
+    exactly). The same values as :func:`controller_objective` squared, for every ``x`` in that
+    ball."""
     points_t, desired_t = state.points.T, desired.T
-    terms = may_touch = None
+    terms = near = None
     if spec.obstacles:
         terms = component_point_terms(points_t, spec.obstacles)
         # Every twist the search evaluates lies in C (up to the feasibility tolerance and a
         # central difference's step), so no gripper 6-vector is faster than the ball's radius.
         speed = radius * (1.0 + 1e-3) + 2.0 * spec.optimizer.fd_step + FEASIBILITY_TOL
         reach = reach_bound(spec.params, spec.obj, state, speed) * spec.settings.dt
-        may_touch = jnp.any(terms[2] <= reach * (1.0 + 1e-3) + 1e-9)
+        near = near_points(points_t, terms, reach)
 
     def f2(x: Array) -> Array:
-        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms, may_touch)
+        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms, None, near)
 
     return f2
 

@@ -33,6 +33,7 @@ from dirigid_jax._math import cast_floats, safe_norm
 from dirigid_jax._pytree import is_host_value, pytree_dataclass
 from dirigid_jax.geometry import HELD_DISTANCE, GraspGeometry, grasp_geometry
 from dirigid_jax.obstacles import (
+    NearPoints,
     as_primitives,
     project_component_velocities,
     project_velocities,
@@ -336,6 +337,7 @@ def component_predict(
     points_t: Float[Array, "3 P"],
     point_terms: tuple[Any, ...] | None = None,
     may_touch: Bool[Array, ""] | None = None,
+    near: NearPoints | None = None,
 ) -> Float[Array, "3 P"]:
     """:func:`predict_velocities` component-major: ``(3, P)``, its transpose (pure, no
     validation). ``points_t`` is ``state.points.T`` and ``point_terms`` (optional) the points'
@@ -343,7 +345,10 @@ def component_predict(
     evaluates many twists at one state (the controllers' line searches) makes them once,
     outside its loop. ``may_touch`` (optional, a boolean array): False is the caller's promise
     that Eq. 9 changes no velocity for this twist (no point can reach an obstacle within
-    ``dt``; see :func:`reach_bound`), and the projection is skipped at run time."""
+    ``dt``; see :func:`reach_bound`), and the projection is skipped at run time. ``near``
+    (optional, :func:`~dirigid_jax.obstacles.near_points` under the same promise for each
+    point): the projection runs only on the points that may reach an obstacle (``may_touch``
+    is then not needed)."""
     _check_model(params)
     params, geometry, state, twist, _ = _working(params, obj, state, twist, None)
     obj = DeformableObject(rest_distances=obj.rest_distances, grasp=obj.grasp, geometry=geometry)
@@ -357,7 +362,10 @@ def component_predict(
         def project(v: Array) -> Array:
             return project_component_velocities(points_t, v, prims, step, point_terms)
 
-        if may_touch is None:
+        if near is not None:
+            near = cast_floats(near, dtype)
+            pdot_t = project_component_velocities(points_t, pdot_t, prims, step, point_terms, near)
+        elif may_touch is None:
             pdot_t = project(pdot_t)
         else:
             pdot_t = jax.lax.cond(may_touch, project, lambda v: v, pdot_t)

@@ -35,9 +35,11 @@ from dirigid_jax._math import safe_norm, safe_normalize, safe_sqrt
 from dirigid_jax._pytree import is_concrete, is_host_value, pytree_dataclass
 
 __all__ = [
+    "NEAR_MIN_CAPACITY",
     "Box",
     "Capsule",
     "Cylinder",
+    "NearPoints",
     "Obstacle",
     "Plane",
     "Sphere",
@@ -46,6 +48,8 @@ __all__ = [
     "component_point_terms",
     "distance_and_normal",
     "from_description",
+    "near_capacities",
+    "near_points",
     "point_terms",
     "project_component_velocities",
     "project_given",
@@ -551,22 +555,114 @@ def component_point_terms(
     return jax.vmap(_point_terms_sdf, in_axes=(None, 1), out_axes=(0, 1, 0))(prims, points_t)
 
 
+# The smallest capacity of a compacted set of points near an obstacle (:func:`near_points`).
+NEAR_MIN_CAPACITY = 32
+
+
+def near_capacities(num_points: int) -> tuple[int, ...]:
+    """The capacities of :func:`near_points`'s compacted sets for an object of ``num_points``
+    points (static): one, the largest power of two up to a quarter of the points, from
+    ``4 * NEAR_MIN_CAPACITY`` points on (none for a rope of 29 or 39; 64 for a 20 x 20 cloth,
+    256 for 30 x 50). Each capacity is one more branch of Eq. 9, its derivatives included, in
+    a controller's program: in the cloth task scenes a second level (P / 16) made the calls
+    0.70x as long again but added 5 s to the first call's compile (docs/models.md)."""
+    if num_points < 4 * NEAR_MIN_CAPACITY:
+        return ()
+    return (1 << ((num_points // 4).bit_length() - 1),)
+
+
+@pytree_dataclass
+class NearPoints:
+    """The points that may reach an obstacle within one step, compacted (:func:`near_points`).
+
+    Attributes:
+        level: int32 scalar. 0: no point can reach an obstacle, Eq. 9 changes nothing; ``j`` in
+            1..L: every such point is among the ``index[j - 1]``; L + 1: more than the largest
+            capacity, Eq. 9 runs on all points.
+        index: per capacity K_j, (K_j,) int32 point indices in ascending order, the near points
+            first, then padded with P (an index past the end: read clamped, written never).
+        points_t: per capacity, the (3, K_j) columns of those points.
+        terms: per capacity, their :func:`component_point_terms` (inside (K_j,), normal
+            (3, K_j), sdf (K_j,)).
+    """
+
+    level: Array
+    index: tuple[Array, ...]
+    points_t: tuple[Array, ...]
+    terms: tuple[tuple[Array, Array, Array], ...]
+
+
+def near_points(
+    points_t: Float[Array, "3 P"], terms: tuple[Any, ...], reach: Float[Array, " P"]
+) -> NearPoints:
+    """Which points may reach an obstacle within one step, compacted for Eq. 9 (pure).
+
+    ``terms``: the points' :func:`component_point_terms`; ``reach`` (m): a bound of each
+    point's displacement over the step (:func:`dirigid_jax.models.reach_bound` times dt). A
+    point whose signed distance exceeds its reach (with a relative margin of 1e-3 and 1e-9 m)
+    cannot enter an obstacle in the step, and Eq. 9 leaves its velocity unchanged; the others
+    are gathered into the smallest capacity of :func:`near_capacities` that holds them all.
+    """
+    num_p = points_t.shape[1]
+    near = terms[2] <= reach * (1.0 + 1e-3) + 1e-9
+    count = jnp.sum(near.astype(jnp.int32))
+    caps = near_capacities(num_p)
+    level = jnp.where(count == 0, 0, 1 + sum((count > k).astype(jnp.int32) for k in caps))
+    if not caps:
+        return NearPoints(level=level.astype(jnp.int32), index=(), points_t=(), terms=())
+    first = jnp.nonzero(near, size=caps[-1], fill_value=num_p)[0].astype(jnp.int32)
+    index = tuple(first[:k] for k in caps)
+
+    def take(a: Array, idx: Array) -> Array:
+        return jnp.take(a, idx, axis=-1, mode="clip")
+
+    return NearPoints(
+        level=level.astype(jnp.int32),
+        index=index,
+        points_t=tuple(take(points_t, i) for i in index),
+        terms=tuple(tuple(take(t, i) for t in terms[:3]) for i in index),  # type: ignore[misc]
+    )
+
+
 def project_component_velocities(
     points_t: Float[Array, "3 P"],
     pdot_t: Float[Array, "3 P"],
     obstacles: Any,
     dt: Any,
     terms: tuple[Any, ...] | None = None,
+    near: NearPoints | None = None,
 ) -> Float[Array, "3 P"]:
     """:func:`project_velocities` on component-major (3, P) arrays (their transposes), the
     layout of :func:`dirigid_jax.models.component_velocities` (no validation). ``terms``: the
-    points' :func:`component_point_terms`, when already computed."""
+    points' :func:`component_point_terms`, when already computed. ``near`` (optional, from
+    :func:`near_points`): Eq. 9 runs only on the points that may reach an obstacle -- none, a
+    compacted set, or all of them, chosen at run time (``lax.switch``; under ``vmap`` over
+    states every branch runs) -- the same velocities, since the others are left unchanged."""
     prims = as_primitives(obstacles)
     if not prims:
         return pdot_t
-    inside, n_in = (component_point_terms(points_t, prims) if terms is None else terms)[:2]
     one = jax.vmap(project_given, in_axes=(None, 1, 1, None, 0, 1), out_axes=1)
-    return one(prims, points_t, pdot_t, dt, inside, n_in)
+
+    def every(v: Array) -> Array:
+        inside, n_in = (component_point_terms(points_t, prims) if terms is None else terms)[:2]
+        return one(prims, points_t, v, dt, inside, n_in)
+
+    if near is None:
+        return every(pdot_t)
+
+    def subset(j: int) -> Any:
+        def run(v: Array) -> Array:
+            idx = near.index[j]
+            inside, n_in = near.terms[j][:2]
+            sub = one(
+                prims, near.points_t[j], jnp.take(v, idx, axis=1, mode="clip"), dt, inside, n_in
+            )
+            return v.at[:, idx].set(sub, mode="drop")
+
+        return run
+
+    branches = [lambda v: v, *(subset(j) for j in range(len(near.index))), every]
+    return jax.lax.switch(near.level, branches, pdot_t)
 
 
 _project_jit = jax.jit(project_velocities)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -142,6 +144,104 @@ def test_component_major_layout_is_the_transpose(case):
 
         check_grads(jax.jit(f), (jnp.asarray(twist),), order=1, modes=("fwd", "rev"), eps=1e-6)
     assert any(acted)
+
+
+def test_near_points_run_eq9_only_where_a_point_can_reach_and_change_nothing():
+    """obstacles.near_points (what lets the controllers run Eq. 9 on the points near an
+    obstacle only): for a 160-point cloth over a plane (capacity 32), no point near (level 0),
+    a few (level 1: gathered in ascending order, padded with P) and a hundred (level 2: all
+    points), exactly the points whose signed distance is within their reach; component_predict
+    with it equals the full projection to the bit for twists within the speed bound, both
+    models, eagerly and with the level decided inside jit; the projection acts at level 1; its
+    gradients match finite differences there; the search's objective (loop_objective2) on this
+    cloth equals the public one squared."""
+    from dirigid_jax import controllers as ctl
+    from dirigid_jax.models import component_predict, reach_bound
+
+    rng = np.random.default_rng(11)
+    pts, rest, grasp, pos, rot = cloth_case(rng, 16, 10)
+    obj = dj.DeformableObject.create(rest, grasp)
+    state = dj.ObjectState.create(pts, pos, rot)
+    num_p = len(pts)
+    assert ob.near_capacities(num_p) == (32,)
+    speed, dt = 0.3, 0.002
+    pts_t = jnp.asarray(pts).T
+    params_all = (dj.DirectionalRigidity(4.0, 10.0, 20.0), dj.DiminishingRigidity(10.0, 14.0))
+    for params in params_all:
+        reach = np.asarray(reach_bound(params, obj, state, speed)) * dt
+        gap = np.sort(pts[:, 2] - reach)
+        low = np.sort(pts[:, 2])[2]  # three points on or under the plane
+        for want_level, h in ((0, gap[0] - 0.01), (1, low + 1e-9), (2, gap[99] + 1e-7)):
+            obs = ob.as_primitives(
+                ob.union(ob.Plane([0, 0, h], [0, 0, 1]), ob.Sphere([5.0, 5.0, 5.0], 0.1))
+            )
+            terms = ob.component_point_terms(pts_t, obs)
+            near = ob.near_points(pts_t, terms, jnp.asarray(reach))
+            sdf = np.asarray(terms[2])
+            mask = sdf <= reach * (1.0 + 1e-3) + 1e-9
+            assert int(near.level) == want_level
+            assert int(mask.sum()) in ((0,), range(3, 33), (100,))[want_level]
+            idx = np.asarray(near.index[0])
+            k = min(int(mask.sum()), 32)
+            np.testing.assert_array_equal(idx[:k], np.nonzero(mask)[0][:k])
+            if want_level < 2:
+                assert np.all(idx[k:] == num_p)
+            for got, full in zip(near.terms[0], terms, strict=True):
+                np.testing.assert_array_equal(
+                    np.asarray(got)[..., :k], np.asarray(full)[..., idx[:k]]
+                )
+
+            def jitted(t, s, r, params=params, obs=obs, cull=True):  # type: ignore[no-untyped-def]
+                terms = ob.component_point_terms(s, obs)
+                near = ob.near_points(s, terms, r) if cull else None
+                return component_predict(params, obj, state, t, obs, dt, s, terms, near=near)
+
+            in_jit = jax.jit(jitted)
+            in_jit_full = jax.jit(functools.partial(jitted, cull=False))
+            acted = False
+            for _ in range(6):
+                twist = rng.standard_normal((2, 6))
+                twist[:, 2] -= 3.0  # mostly downwards, into the plane
+                twist *= (
+                    speed * rng.uniform(0.2, 1.0) / np.linalg.norm(twist, axis=1, keepdims=True)
+                )
+                tw = jnp.asarray(twist)
+                full = np.asarray(component_predict(params, obj, state, tw, obs, dt, pts_t, terms))
+                culled = component_predict(params, obj, state, tw, obs, dt, pts_t, terms, near=near)
+                np.testing.assert_array_equal(np.asarray(culled), full)
+                r = jnp.asarray(reach)
+                np.testing.assert_array_equal(
+                    np.asarray(in_jit(tw, pts_t, r)), np.asarray(in_jit_full(tw, pts_t, r))
+                )
+                blind = np.asarray(component_predict(params, obj, state, tw, (), dt, pts_t))
+                acted |= bool(np.any(blind != full))
+            assert acted == (want_level > 0)
+            if want_level == 1:
+
+                def f(t, params=params, obs=obs, terms=terms, near=near):  # type: ignore[no-untyped-def]
+                    return component_predict(
+                        params, obj, state, t, obs, dt, pts_t, terms, near=near
+                    )
+
+                check_grads(jax.jit(f), (tw,), order=1, modes=("fwd", "rev"), eps=1e-6)
+    # The controller's search objective on this cloth (level 1 for the plane as placed last).
+    rest_pos = dj.cloth_rest_positions(16, 10, 0.3, 0.25)
+    settings_ = dj.ConstraintSettings(dt=dt, dq_max=speed * dt / 1.5)
+    h = np.sort(pts[:, 2])[5]
+    ctrl = dj.NewController(
+        obj,
+        dj.stretching_pairs(rest_pos, rest, grasp),
+        obstacles=ob.Plane([0, 0, h], [0, 0, 1]),
+        settings=settings_,
+    )
+    desired = jnp.asarray(0.1 * rng.standard_normal((num_p, 3)))
+    w = jnp.ones(num_p)
+    f2 = jax.jit(ctl.loop_objective2(ctrl.spec, state, desired, w, settings_.radius))
+    for _ in range(4):
+        x = rng.standard_normal(12)
+        x *= settings_.radius * rng.uniform(0, 1) / np.linalg.norm(x)
+        want = float(dj.controller_objective(ctrl.spec, state, desired, w, x)) ** 2
+        np.testing.assert_allclose(float(f2(jnp.asarray(x))), want, rtol=1e-12)
 
 
 @settings(max_examples=30, deadline=None)
