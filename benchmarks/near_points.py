@@ -41,9 +41,6 @@ from dirigid_jax import obstacles as ob
 from dirigid_jax.experiments.common import scene_for
 from dirigid_jax.experiments.paper_tasks import paper_task
 from dirigid_jax.loop import paper_controller, run_closed_loop
-from dirigid_jax.models import reach_bound
-from dirigid_jax.optimize import OptimizerSettings
-from dirigid_jax.projection import FEASIBILITY_TOL
 
 SCENES = ("cloth-covering-two-cylinders", "cloth-passing-single-pole")
 
@@ -65,11 +62,9 @@ class _Recording:
 
 def _near_count(spec: Any, state: Any) -> int:
     """Points within one step's reach of an obstacle, as the controller's search counts them."""
-    opt: OptimizerSettings = spec.optimizer
-    speed = spec.settings.radius * (1.0 + 1e-3) + 2.0 * opt.fd_step + FEASIBILITY_TOL
-    reach = np.asarray(reach_bound(spec.params, spec.obj, state, speed)) * spec.settings.dt
-    sdf = np.asarray(ob.component_point_terms(state.points.T, spec.obstacles)[2])
-    return int(np.sum(sdf <= reach * (1.0 + 1e-3) + 1e-9))
+    terms = ob.component_point_terms(state.points.T, spec.obstacles)
+    reach = ctl._search_reach(spec, state, spec.settings.radius)
+    return int(ob.near_points(state.points.T, terms, reach).count)
 
 
 def _program(no_sets: bool) -> tuple[Any, Any]:

@@ -162,7 +162,6 @@ def _objective2_t(
     weights: Array,
     x: Array,
     point_terms: tuple[Array, ...] | None = None,
-    may_touch: Array | None = None,
     near: NearPoints | None = None,
 ) -> Array:
     """e(x)^2 on component-major (3, P) arrays: the transposes of the points and the desired
@@ -177,8 +176,7 @@ def _objective2_t(
         spec.settings.dt,
         points_t,
         point_terms,
-        may_touch,
-        near,
+        near=near,
     )
     return jnp.sum(weights * jnp.sum((pdot_t - desired_t) ** 2, axis=0))
 
@@ -201,16 +199,21 @@ def loop_objective2(
     terms = near = None
     if spec.obstacles:
         terms = component_point_terms(points_t, spec.obstacles)
-        # Every twist the search evaluates lies in C (up to the feasibility tolerance and a
-        # central difference's step), so no gripper 6-vector is faster than the ball's radius.
-        speed = radius * (1.0 + 1e-3) + 2.0 * spec.optimizer.fd_step + FEASIBILITY_TOL
-        reach = reach_bound(spec.params, spec.obj, state, speed) * spec.settings.dt
-        near = near_points(points_t, terms, reach)
+        near = near_points(points_t, terms, _search_reach(spec, state, radius))
 
     def f2(x: Array) -> Array:
-        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms, None, near)
+        return _objective2_t(spec, state, points_t, desired_t, weights, x, terms, near)
 
     return f2
+
+
+def _search_reach(spec: NewControllerSpec, state: ObjectState, radius: Any) -> Array:
+    """(P,) metres: how far each point can move in one step (``dt``) under any twist the new
+    controller's search evaluates (:func:`~dirigid_jax.models.reach_bound`). Every such twist
+    lies in C up to the feasibility tolerance and a central difference's step, so no gripper
+    6-vector is faster than the velocity ball's ``radius`` plus those."""
+    speed = radius * (1.0 + 1e-3) + 2.0 * spec.optimizer.fd_step + FEASIBILITY_TOL
+    return reach_bound(spec.params, spec.obj, state, speed) * spec.settings.dt
 
 
 @jax.custom_jvp

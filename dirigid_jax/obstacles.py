@@ -576,6 +576,7 @@ class NearPoints:
     """The points that may reach an obstacle within one step, compacted (:func:`near_points`).
 
     Attributes:
+        count: int32 scalar, how many points may reach an obstacle.
         level: int32 scalar. 0: no point can reach an obstacle, Eq. 9 changes nothing; ``j`` in
             1..L: every such point is among the ``index[j - 1]``; L + 1: more than the largest
             capacity, Eq. 9 runs on all points.
@@ -586,6 +587,7 @@ class NearPoints:
             (3, K_j), sdf (K_j,)).
     """
 
+    count: Array
     level: Array
     index: tuple[Array, ...]
     points_t: tuple[Array, ...]
@@ -609,7 +611,9 @@ def near_points(
     caps = near_capacities(num_p)
     level = jnp.where(count == 0, 0, 1 + sum((count > k).astype(jnp.int32) for k in caps))
     if not caps:
-        return NearPoints(level=level.astype(jnp.int32), index=(), points_t=(), terms=())
+        return NearPoints(
+            count=count, level=level.astype(jnp.int32), index=(), points_t=(), terms=()
+        )
     first = jnp.nonzero(near, size=caps[-1], fill_value=num_p)[0].astype(jnp.int32)
     index = tuple(first[:k] for k in caps)
 
@@ -617,6 +621,7 @@ def near_points(
         return jnp.take(a, idx, axis=-1, mode="clip")
 
     return NearPoints(
+        count=count,
         level=level.astype(jnp.int32),
         index=index,
         points_t=tuple(take(points_t, i) for i in index),
