@@ -95,13 +95,20 @@ class Scores:
     best_objective: Float[Array, ""]
 
 
+@jax.jit
+def _union_sdf(points: Float[Array, "P 3"], prims: tuple[Any, ...]) -> Float[Array, " P"]:
+    """The union's signed distance at every point, in one compiled program (eagerly, the
+    ``vmap`` of each primitive's SDF was traced and dispatched op by op on every call: 8.5 ms
+    per call for a rope of 29 points beside a table and a cylinder)."""
+    return jnp.min(jnp.stack([jax.vmap(p.sdf)(points) for p in prims]), axis=0)
+
+
 def _near_points(
     points: np.ndarray, prims: tuple[Any, ...], reach: float, minimum: int = 0
 ) -> np.ndarray:
     if not prims:
         return np.zeros(0, dtype=np.int32)
-    x = jnp.asarray(points)
-    sdf = np.min(np.stack([np.asarray(jax.vmap(p.sdf)(x)) for p in prims]), axis=0)
+    sdf = np.asarray(_union_sdf(points, tuple(prims)))  # a host array: converted on entry
     idx = np.flatnonzero(sdf <= reach).astype(np.int32)
     size = 1 << int(np.ceil(np.log2(idx.size))) if idx.size else 0  # few sizes compile
     size = max(min(size, points.shape[0]), min(minimum, points.shape[0]))

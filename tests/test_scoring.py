@@ -207,6 +207,31 @@ def test_sampling_controller_commands_are_feasible_and_reproducible():
         # no worse than the new controller's own command
         e_s = objective(ctrl.spec, state, desired, weights, xa)
         assert float(e_s) <= float(e_new) + 1e-6
+        # the refinement's objective (the search's, with the state's Eq. 9 terms made once) is
+        # the controller objective at the command it returns
+        np.testing.assert_allclose(float(info.objective_end), float(e_s), rtol=1e-12)
+
+
+def test_sampling_refinement_objective_is_the_controller_objective_where_eq9_acts():
+    """Desired motion into the table: Eq. 9 changes the predicted velocities at the command,
+    and the objective the refinement reports there is the controller objective (the full
+    model with Eq. 9 on every point), not the unprojected one."""
+    rng = np.random.default_rng(11)
+    ctrl, state, desired, weights = _rope_problem(rng, obstacles=False)
+    table = ob.Plane([0, 0, float(np.asarray(state.points)[:, 2].min()) - 0.0005], [0, 0, 1])
+    bare = ctrl
+    ctrl = dj.NewController(
+        ctrl.obj, ctrl.pairs, obstacles=(table,), gripper_obstacles=(), settings=SETTINGS
+    )
+    desired = desired + np.array([0.0, 0.0, -0.3])
+    controller = SamplingController(ctrl, SamplingSettings(num_samples=32, num_refine=2), seed=5)
+    x, info = controller(state, desired, weights)
+    objective = jax.jit(dj.controller_objective)
+    e = float(objective(ctrl.spec, state, desired, weights, x))
+    e_unprojected = float(objective(bare.spec, state, desired, weights, x))
+    assert int(info.status) == int(dj.Status.SOLVED)
+    assert abs(e - e_unprojected) > 1e-2 * e  # Eq. 9 acts at this command
+    np.testing.assert_allclose(float(info.objective_end), e, rtol=1e-12)
 
 
 def test_sampling_controller_pads_the_near_points_without_changing_its_command():
