@@ -17,9 +17,10 @@ Candidates are processed ``chunk`` at a time (memory O(chunk * P)); on several d
 :func:`score_sharded` splits them over a device mesh with the same code.
 
 The obstacle projection is only evaluated for the points within ``reach`` of an obstacle, where
-``reach`` bounds how far any point can move in one step under a twist inside the velocity ball
-(``radius * (1 + max lever arm) * dt``, doubled). A candidate outside the ball is infeasible;
-its objective then ignores obstacles farther than that reach.
+``reach`` bounds how far each point can move in one step under a twist inside the velocity ball
+(:func:`~dirigid_jax.models.reach_bound` x dt, the bound of the new controller's near-point
+sets). A candidate outside the ball is infeasible; its objective then ignores obstacles farther
+than that reach.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from dirigid_jax._math import cast_floats, safe_norm
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import ConstraintSet, build_constraints_core, violations
 from dirigid_jax.controllers import NewControllerSpec, screened_stretch
-from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state
+from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state, reach_bound
 from dirigid_jax.obstacles import as_primitives, point_terms, project_given
 
 __all__ = [
@@ -96,23 +97,17 @@ class Scores:
 
 
 @jax.jit
-def _union_sdf(points: Float[Array, "P 3"], prims: tuple[Any, ...]) -> Float[Array, " P"]:
-    """The union's signed distance at every point, in one compiled program (eagerly, the
-    ``vmap`` of each primitive's SDF was traced and dispatched op by op on every call: 8.5 ms
-    per call for a rope of 29 points beside a table and a cylinder)."""
-    return jnp.min(jnp.stack([jax.vmap(p.sdf)(points) for p in prims]), axis=0)
-
-
-def _near_points(
-    points: np.ndarray, prims: tuple[Any, ...], reach: float, minimum: int = 0
-) -> np.ndarray:
-    if not prims:
-        return np.zeros(0, dtype=np.int32)
-    sdf = np.asarray(_union_sdf(points, tuple(prims)))  # a host array: converted on entry
-    idx = np.flatnonzero(sdf <= reach).astype(np.int32)
-    size = 1 << int(np.ceil(np.log2(idx.size))) if idx.size else 0  # few sizes compile
-    size = max(min(size, points.shape[0]), min(minimum, points.shape[0]))
-    return np.concatenate([idx, np.full(size - idx.size, -1, dtype=np.int32)])
+def _near_mask(spec: NewControllerSpec, state: ObjectState) -> Bool[Array, " P"]:
+    """Which points may reach an obstacle within one step under a twist of the velocity ball:
+    the union's signed distance against each point's own bound of its displacement
+    (:func:`~dirigid_jax.models.reach_bound` x dt, with the new controller's margins), in one
+    compiled program."""
+    dtype = state.points.dtype
+    prims = cast_floats(tuple(as_primitives(spec.obstacles)), dtype)
+    sdf = jnp.min(jnp.stack([jax.vmap(p.sdf)(state.points) for p in prims]), axis=0)
+    speed = spec.settings.radius * (1.0 + 1e-3) + FEASIBLE_TOL
+    reach = reach_bound(spec.params, spec.obj, state, speed) * spec.settings.dt
+    return sdf <= reach * (1.0 + 1e-3) + 1e-9
 
 
 def make_problem(
@@ -145,16 +140,20 @@ def make_problem(
 
 
 def near_points(spec: NewControllerSpec, state: ObjectState, minimum: int = 0) -> Any:
-    """Indices of the points within one step's reach of an obstacle (host side; padded with -1
-    to a power of two, and to at least ``minimum`` entries or all points, so few sizes compile;
-    no obstacles: an empty array)."""
-    prims = tuple(as_primitives(spec.obstacles))
-    if not prims:
+    """Indices of the points that may reach an obstacle within one step under a twist of the
+    velocity ball (host side; padded with -1 to a power of two, and to at least ``minimum``
+    entries or all points, so few sizes compile; no obstacles: an empty array).
+
+    A point is near when its signed distance to the obstacles is at most its own bound of the
+    step's displacement, :func:`~dirigid_jax.models.reach_bound` x dt (the bound of the new
+    controller's near-point sets, :func:`~dirigid_jax.obstacles.near_points`)."""
+    if not as_primitives(spec.obstacles):
         return np.zeros(0, dtype=np.int32)
-    p = np.asarray(state.points, dtype=float)
-    lever = np.linalg.norm(p[None, :, :] - np.asarray(state.gripper_pos)[:, None, :], axis=-1)
-    reach = 2.0 * spec.settings.radius * (1.0 + float(lever.max())) * spec.settings.dt
-    return _near_points(p, prims, reach, minimum)
+    num_p = state.points.shape[0]
+    idx = np.flatnonzero(np.asarray(_near_mask(spec, state))).astype(np.int32)
+    size = 1 << int(np.ceil(np.log2(idx.size))) if idx.size else 0  # few sizes compile
+    size = max(min(size, num_p), min(minimum, num_p))
+    return np.concatenate([idx, np.full(size - idx.size, -1, dtype=np.int32)])
 
 
 def problem_core(

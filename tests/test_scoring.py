@@ -115,10 +115,26 @@ def test_objective_near_obstacles_equals_full_projection_inside_the_ball():
     """Only points within one step's reach are projected; inside the velocity ball that is exact."""
     rng = np.random.default_rng(3)
     ctrl, state, desired, weights = _rope_problem(rng)
+    # The table 1 mm below the lowest point: within one step's reach of some points only.
+    table = ob.Plane([0, 0, float(np.asarray(state.points)[:, 2].min()) - 0.001], [0, 0, 1])
+    sphere = ctrl.spec.obstacles[1]
+    ctrl = dj.NewController(
+        ctrl.obj,
+        ctrl.pairs,
+        obstacles=(table, sphere),
+        gripper_obstacles=(sphere,),
+        settings=SETTINGS,
+    )
     problem = make_problem(ctrl.spec, state, desired, weights)
     assert 0 < int(np.sum(np.asarray(problem.near) >= 0)) < state.points.shape[0]
     c = problem.constraints
     x = sample_feasible(jax.random.PRNGKey(0), c, 50).reshape(50, 2, 6)
+    # and on the ball's boundary, every gripper as fast as C allows, straight down into the
+    # table: each point then moves as far as it can in the step
+    down = np.zeros((2, 6))
+    down[:, 2] = -float(c.radius)
+    edge = x / jnp.linalg.norm(x, axis=-1, keepdims=True) * c.radius
+    x = jnp.concatenate([x, edge, jnp.asarray(down)[None]])
     s = score(problem, x)
     e = _objectives(ctrl, state, desired, weights, x)
     np.testing.assert_allclose(s.objective, e, rtol=1e-12, atol=1e-14)
@@ -129,12 +145,14 @@ def test_near_point_zero_with_padding_keeps_its_projection():
     must still be projected and must not also count unprojected."""
     rng = np.random.default_rng(5)
     ctrl, state, desired, weights = _rope_problem(rng, obstacles=False)
-    p1 = np.asarray(state.points)[1]
-    obs = (ob.Sphere(p1 - np.array([0.0, 0.0, 0.1005]), 0.1),)  # 0.5 mm below point 1
+    p0 = np.asarray(state.points)[0]
+    obs = (ob.Sphere(p0 - np.array([0.0, 0.0, 0.1005]), 0.1),)  # 0.5 mm below point 0
     ctrl = dj.NewController(ctrl.obj, ctrl.pairs, obstacles=obs, settings=SETTINGS)
-    problem = make_problem(ctrl.spec, state, desired, weights)
-    near = np.asarray(problem.near)
+    # padded as the sampling controller pads its lists (to at least MIN_NEAR entries)
+    near = scoring.near_points(ctrl.spec, state, minimum=8)
     assert 0 in near[near >= 0] and (near < 0).any(), near
+    d, w = jnp.asarray(desired), jnp.asarray(weights)
+    problem = jax.jit(scoring.problem_core)(ctrl.spec, state, d, w, near)
     assert float(problem.far_weights[0]) == 0.0
     x = sample_feasible(jax.random.PRNGKey(1), problem.constraints, 40).reshape(40, 2, 6)
     x = x.at[:, 0, 2].set(-jnp.abs(x[:, 0, 2]))  # gripper 0 moves down: point 0 meets the sphere
