@@ -20,6 +20,10 @@ result and the variants sampled round-robin in one process:
   JAX twist's check on the CPU went through Python floats before too), alternated; ``ratio``
   is python_floats / numpy. The controllers are given weights (ones), as the closed loop
   gives them, so their calls check two arrays.
+- ``state_create``: :meth:`~dirigid_jax.ObjectState.create` of NumPy arrays (what a scene's
+  ``object_state`` does every control step), rope 29 / cloth 20 x 20 / cloth 30 x 50 held by two
+  grippers, against the same checks as they were before (``before``: each array moved by its
+  own ``jnp.asarray``, the rotations checked by NumPy), alternated; ``ratio`` is now / before.
 """
 
 from __future__ import annotations
@@ -57,6 +61,21 @@ def _with_small(fn, small: int):  # type: ignore[no-untyped-def]
             _checks.SMALL_FINITE = old
 
     return run
+
+
+def _create_before(points, pos, rot):  # type: ignore[no-untyped-def]
+    """ObjectState.create as it was: jnp.asarray of each array, the rotations through NumPy."""
+    dims: dict = {}
+    p = _checks.array("points", points, ("P", 3), dims)
+    x = _checks.array("gripper_pos", pos, ("G", 3), dims)
+    r = _checks.array("gripper_rot", rot, ("G", 3, 3), dims)
+    rr = np.asarray(r).astype(float)
+    err = np.abs(np.einsum("...ji,...jk->...ik", rr, rr) - np.eye(3)).max(axis=(-2, -1))
+    det = np.linalg.det(rr)
+    tol = _checks.ROTATION_TOLERANCE
+    if np.flatnonzero(np.atleast_1d((err > tol) | (np.abs(det - 1.0) > tol))).size:
+        raise ValueError("gripper_rot: expected rotation matrices")
+    return dj.ObjectState(points=p, gripper_pos=x, gripper_rot=r)
 
 
 def _medians_us(fns: dict, repeats: int) -> dict[str, float]:
@@ -143,6 +162,25 @@ def main(argv=None) -> int:
     compare("predict rope 39, JAX twist", lambda: dj.predict(params, obj, state, tw))
     compare("predict rope 39, NumPy twist", lambda: dj.predict(params, obj, state, tw_np))
 
+    state_create = []
+    rng = np.random.default_rng(2)
+    rot = np.stack([np.eye(3), np.eye(3)])
+    for label, num_p in (("rope 29", 29), ("cloth 20 x 20", 400), ("cloth 30 x 50", 1500)):
+        pts, pos = rng.normal(size=(num_p, 3)), rng.normal(size=(2, 3))
+        fns = {
+            "now": lambda pts=pts, pos=pos: dj.ObjectState.create(pts, pos, rot),
+            "before": lambda pts=pts, pos=pos: _create_before(pts, pos, rot),
+        }
+        for _ in range(passes):
+            m = _medians_us(fns, repeats)
+            row = {"case": label, **{f"{k}_us": v for k, v in m.items()}}
+            row["ratio"] = m["now"] / m["before"]
+            state_create.append(row)
+            print(
+                f"ObjectState.create {label:14s} now {m['now']:6.1f} us  before "
+                f"{m['before']:6.1f} us  ratio {row['ratio']:.3f}"
+            )
+
     _timing.write_json(
         args.out,
         {
@@ -152,6 +190,7 @@ def main(argv=None) -> int:
             "repeats": repeats,
             "sizes": sizes,
             "wrappers": wrappers,
+            "state_create": state_create,
         },
     )
     return 0

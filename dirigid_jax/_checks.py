@@ -17,6 +17,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,6 +30,7 @@ __all__ = [
     "all_finite",
     "any_negative",
     "array",
+    "as_jax",
     "boolean",
     "grasp",
     "integer_setting",
@@ -60,6 +62,26 @@ def all_finite(a: np.ndarray) -> bool:
     if a.size <= SMALL_FINITE:
         return all(map(math.isfinite, a.ravel().tolist()))
     return bool(np.isfinite(a).all())
+
+
+# The identity, compiled: host arrays handed to it come back as JAX arrays (the dtype canonicalised
+# as by jnp.asarray). One call for three arrays cost 16-30 us on the project's CPU (jax 0.10),
+# where jnp.asarray cost 40-90 us per array (ObjectState.create: benchmarks/checks_overhead.py,
+# ``state_create``).
+_identity = jax.jit(lambda *xs: xs)
+
+
+def as_jax(*xs: Any) -> tuple[Any, ...]:
+    """``jnp.asarray`` of each argument: JAX arrays (tracers included) as they are, the others
+    (NumPy arrays) moved to the default device together by one compiled identity call."""
+    host = [k for k, x in enumerate(xs) if not isinstance(x, jax.Array)]
+    if not host:
+        return xs
+    moved = _identity(*(xs[k] for k in host))
+    out = list(xs)
+    for k, m in zip(host, moved, strict=True):
+        out[k] = m
+    return tuple(out)
 
 
 def any_negative(a: np.ndarray) -> bool:
@@ -212,18 +234,40 @@ def rotations(name: str, rot: Any) -> None:
     r = _host(rot)
     if r is None:
         return
-    r = r.astype(float)
-    eye = np.eye(3)
-    err = np.abs(np.einsum("...ji,...jk->...ik", r, r) - eye).max(axis=(-2, -1))
-    det = np.linalg.det(r)
-    bad = np.flatnonzero(
-        np.atleast_1d((err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE))
-    )
-    if bad.size:
+    if r.size <= SMALL_FINITE:
+        # A few grippers' rotations through Python floats (the NumPy path below cost ~20 us).
+        bad = [k for k, m in enumerate(r.reshape(-1, 3, 3).tolist()) if not _is_rotation(m)]
+        first = bad[0] if bad else None
+    else:
+        r = r.astype(float)
+        eye = np.eye(3)
+        with np.errstate(invalid="ignore"):  # NaN entries: rejected below, without a warning
+            err = np.abs(np.einsum("...ji,...jk->...ik", r, r) - eye).max(axis=(-2, -1))
+            det = np.linalg.det(r)
+        ok = (err <= ROTATION_TOLERANCE) & (np.abs(det - 1.0) <= ROTATION_TOLERANCE)
+        idx = np.flatnonzero(~np.atleast_1d(ok))
+        first = int(idx[0]) if idx.size else None
+    if first is not None:
         raise ValueError(
             f"{name}: expected rotation matrices (R^T R = I, det R = +1 within "
-            f"{ROTATION_TOLERANCE}); entry {int(bad[0])} is not one"
+            f"{ROTATION_TOLERANCE}); entry {first} is not one"
         )
+
+
+def _is_rotation(m: list[list[float]]) -> bool:
+    """R^T R = I and det R = +1 within :data:`ROTATION_TOLERANCE` for one 3 x 3 nested list
+    (False for NaN entries, as the NumPy test)."""
+    for i in range(3):
+        for k in range(i, 3):
+            dot = m[0][i] * m[0][k] + m[1][i] * m[1][k] + m[2][i] * m[2][k]
+            if not abs(dot - (1.0 if i == k else 0.0)) <= ROTATION_TOLERANCE:
+                return False
+    det = (
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    )
+    return abs(det - 1.0) <= ROTATION_TOLERANCE
 
 
 def grasp(name: str, x: Any, dims: dict[str, int]) -> Any:

@@ -116,10 +116,11 @@ class ObjectState:
     def create(points: Any, gripper_pos: Any, gripper_rot: Any) -> ObjectState:
         """Validate shapes (always) and values (finite, proper rotations; when concrete)."""
         dims: dict[str, int] = {}
-        p = _checks.array("points", points, ("P", 3), dims)
-        x = _checks.array("gripper_pos", gripper_pos, ("G", 3), dims)
-        r = _checks.array("gripper_rot", gripper_rot, ("G", 3, 3), dims)
+        p = _checks.array("points", points, ("P", 3), dims, convert=False)
+        x = _checks.array("gripper_pos", gripper_pos, ("G", 3), dims, convert=False)
+        r = _checks.array("gripper_rot", gripper_rot, ("G", 3, 3), dims, convert=False)
         _checks.rotations("gripper_rot", r)
+        p, x, r = _checks.as_jax(p, x, r)
         return ObjectState(points=p, gripper_pos=x, gripper_rot=r)
 
 

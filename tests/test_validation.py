@@ -185,6 +185,56 @@ def test_finite_check_agrees_on_both_sides_of_its_size_switch():
             assert _checks.any_negative(b) and _checks.any_negative(b.reshape(-1, 1))
 
 
+def test_rotation_check_agrees_on_both_sides_of_its_size_switch():
+    """Rotations of up to SMALL_FINITE values are checked through Python floats, more through
+    NumPy: both accept random rotations (float32 rounding included) and reject the same
+    perturbed, scaled, reflected, singular and NaN blocks, naming the same entry."""
+    from dirigid_jax import _checks
+
+    rng = np.random.default_rng(12)
+    q, _ = np.linalg.qr(rng.standard_normal((40, 3, 3)))
+    good = q * np.sign(np.linalg.det(q))[:, None, None]  # det +1
+    tol = _checks.ROTATION_TOLERANCE
+    bad = {
+        "off": good[0] + np.diag([0.0, 3.0 * tol, 0.0]),
+        "scaled": 1.001 * good[1],
+        "reflected": good[2] @ np.diag([1.0, 1.0, -1.0]),
+        "singular": np.zeros((3, 3)),
+        "nan": np.full((3, 3), np.nan),
+    }
+    for n in (1, 2, _checks.SMALL_FINITE // 9, _checks.SMALL_FINITE // 9 + 1, 40):
+        block = good[:n]
+        assert (block.size <= _checks.SMALL_FINITE) == (n <= _checks.SMALL_FINITE // 9)
+        _checks.rotations("r", block)
+        _checks.rotations("r", block.astype(np.float32))
+        _checks.rotations("r", block + 0.1 * tol)  # within the tolerance
+        for m in bad.values():
+            for at in {0, n - 1}:
+                b = block.copy()
+                b[at] = m
+                with pytest.raises(ValueError, match=f"r: expected rotation.*entry {at} is"):
+                    _checks.rotations("r", b)
+    _checks.rotations("r", good[0])  # one (3, 3) matrix
+    with pytest.raises(ValueError, match="entry 0 is not one"):
+        _checks.rotations("r", bad["reflected"])
+
+
+def test_as_jax_moves_host_arrays_as_jnp_asarray_does_and_keeps_jax_arrays():
+    from dirigid_jax import _checks
+
+    a, b = np.arange(6.0).reshape(2, 3), np.eye(3, dtype=np.float32)
+    c = jnp.ones(4)
+    out = _checks.as_jax(a, c, b)
+    assert out[1] is c
+    for got, ref in zip(out, (jnp.asarray(a), c, jnp.asarray(b)), strict=True):
+        assert isinstance(got, jax.Array) and got.dtype == ref.dtype
+        assert got.weak_type == ref.weak_type
+        np.testing.assert_array_equal(got, ref)
+    assert _checks.as_jax(c) == (c,)
+    traced = jax.jit(lambda x: _checks.as_jax(x, a)[0] * 2.0)(c)  # a tracer passes through
+    np.testing.assert_array_equal(traced, 2.0 * c)
+
+
 def test_desired_velocity_of_nan_or_inf_is_rejected_on_both_sides_of_the_switch():
     """The controller's desired velocities go through the same check: small objects by Python
     floats, large ones by NumPy; either way a NaN names the argument."""
