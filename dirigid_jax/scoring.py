@@ -128,13 +128,15 @@ def make_problem(
     check_state(obj, state)
     num_p = obj.rest_distances.shape[0]
     dims: dict[str, Any] = {"P": num_p, "@sources": {"P": "the object"}}
-    pd = _checks.array("desired", desired, ("P", 3), dims)
+    # Host arrays go to the program as they are (it converts them on entry; jnp.asarray first
+    # cost 40-90 us per array on the project's CPU with jax 0.10).
+    pd = _checks.array("desired", desired, ("P", 3), dims, convert=False)
     w = (
-        jnp.ones(num_p, pd.dtype)
+        np.ones(num_p, np.dtype(pd.dtype))
         if weights is None
-        else _checks.array("weights", weights, ("P",), dims)
+        else _checks.array("weights", weights, ("P",), dims, convert=False)
     )
-    if not isinstance(w, jax.core.Tracer) and np.any(np.asarray(w) < 0):
+    if not isinstance(w, jax.core.Tracer) and _checks.any_negative(np.asarray(w)):
         raise ValueError("weights: expected non-negative per-point weights")
     return _problem_core_jit(spec, state, pd, w, near_points(spec, state))
 
