@@ -130,19 +130,24 @@ def main(argv=None) -> int:
                 f"{row['numpy_extra_us']:5.1f}  python floats {row['python_floats_extra_us']:5.1f}"
             )
 
-    wrappers = []
-
-    def compare(name: str, fn) -> None:  # type: ignore[no-untyped-def]
-        fns = {"python_floats": fn, "numpy": _with_small(fn, 0)}
+    def paired(rows: list, name: str, fns: dict) -> None:
+        """``passes`` rows of the two variants' medians, alternated, and their ratio (the first
+        over the second)."""
+        first, second = fns
         for _ in range(passes):
             m = _medians_us(fns, repeats)
             row = {"case": name, **{f"{k}_us": v for k, v in m.items()}}
-            row["ratio"] = m["python_floats"] / m["numpy"]
-            wrappers.append(row)
+            row["ratio"] = m[first] / m[second]
+            rows.append(row)
             print(
-                f"{name:32s} python floats {m['python_floats']:6.1f} us  numpy "
-                f"{m['numpy']:6.1f} us  ratio {row['ratio']:.3f}"
+                f"{name:32s} {first} {m[first]:6.1f} us  {second} {m[second]:6.1f} us  "
+                f"ratio {row['ratio']:.3f}"
             )
+
+    wrappers: list = []
+
+    def compare(name: str, fn) -> None:  # type: ignore[no-untyped-def]
+        paired(wrappers, name, {"python_floats": fn, "numpy": _with_small(fn, 0)})
 
     for size in (29,) if args.quick else (29, 39):
         rest_pos, obj, pairs, _ = ct.make_scene("rope", size, 1.10)
@@ -162,7 +167,7 @@ def main(argv=None) -> int:
     compare("predict rope 39, JAX twist", lambda: dj.predict(params, obj, state, tw))
     compare("predict rope 39, NumPy twist", lambda: dj.predict(params, obj, state, tw_np))
 
-    state_create = []
+    state_create: list = []
     rng = np.random.default_rng(2)
     rot = np.stack([np.eye(3), np.eye(3)])
     for label, num_p in (("rope 29", 29), ("cloth 20 x 20", 400), ("cloth 30 x 50", 1500)):
@@ -171,15 +176,7 @@ def main(argv=None) -> int:
             "now": lambda pts=pts, pos=pos: dj.ObjectState.create(pts, pos, rot),
             "before": lambda pts=pts, pos=pos: _create_before(pts, pos, rot),
         }
-        for _ in range(passes):
-            m = _medians_us(fns, repeats)
-            row = {"case": label, **{f"{k}_us": v for k, v in m.items()}}
-            row["ratio"] = m["now"] / m["before"]
-            state_create.append(row)
-            print(
-                f"ObjectState.create {label:14s} now {m['now']:6.1f} us  before "
-                f"{m['before']:6.1f} us  ratio {row['ratio']:.3f}"
-            )
+        paired(state_create, f"ObjectState.create {label}", fns)
 
     _timing.write_json(
         args.out,
