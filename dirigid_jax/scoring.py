@@ -148,11 +148,18 @@ def near_points(spec: NewControllerSpec, state: ObjectState, minimum: int = 0) -
 
     A point is near when its signed distance to the obstacles is at most its own bound of the
     step's displacement, :func:`~dirigid_jax.models.reach_bound` x dt (the bound of the new
-    controller's near-point sets, :func:`~dirigid_jax.obstacles.near_points`)."""
+    controller's near-point sets, :func:`~dirigid_jax.obstacles.near_points`). Called inside a
+    caller's ``jit``, ``vmap`` or ``grad`` (a traced state, or any call while tracing), every
+    point is listed: the scores are then the same up to rounding, Eq. 9 run on all points."""
     if not as_primitives(spec.obstacles):
         return np.zeros(0, dtype=np.int32)
     num_p = state.points.shape[0]
-    idx = np.flatnonzero(np.asarray(_near_mask(spec, state))).astype(np.int32)
+    mask = _near_mask(spec, state)
+    if isinstance(mask, jax.core.Tracer):
+        # Inside a caller's jit, vmap or grad the list cannot be read on the host: every point
+        # (Eq. 9 on all of them, exact for every candidate).
+        return np.arange(num_p, dtype=np.int32)
+    idx = np.flatnonzero(np.asarray(mask)).astype(np.int32)
     size = 1 << int(np.ceil(np.log2(idx.size))) if idx.size else 0  # few sizes compile
     size = max(min(size, num_p), min(minimum, num_p))
     return np.concatenate([idx, np.full(size - idx.size, -1, dtype=np.int32)])

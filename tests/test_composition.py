@@ -116,6 +116,30 @@ def test_controllers_jit_and_vmap_over_states_and_desired_motion():
     np.testing.assert_allclose(qbv[0], qb, rtol=1e-10)
 
 
+def test_scoring_under_jit_and_vmap_over_desired_motion():
+    """make_problem + score inside a caller's jit / vmap: the near-point list cannot be read on
+    the host there, so every point is projected; the scores equal the eager ones (whose list
+    holds the points near the table only) to rounding."""
+    from dirigid_jax.scoring import make_problem, score
+
+    low = float(np.asarray(STATE.points)[:, 2].min())
+    table = dj.obstacles.Plane([0, 0, low - 0.001], [0, 0, 1])
+    ctrl = dj.NewController(OBJ, PAIRS, obstacles=table, gripper_obstacles=())
+    cands = jnp.asarray(0.2 * np.random.default_rng(2).standard_normal((16, 2, 6)))
+    cands = cands.at[:, :, 2].set(-0.19)  # down, into the table
+    eager = make_problem(ctrl.spec, STATE, DESIRED)
+    assert 0 < int(np.sum(np.asarray(eager.near) >= 0)) < P
+    s = score(eager, cands)
+    sj = jax.jit(lambda d: score(make_problem(ctrl.spec, STATE, d), cands))(jnp.asarray(DESIRED))
+    np.testing.assert_allclose(sj.objective, s.objective, rtol=1e-12)
+    np.testing.assert_array_equal(sj.feasible, s.feasible)
+    desired = jnp.stack([DESIRED, -DESIRED])
+    sv = jax.vmap(lambda d: score(make_problem(ctrl.spec, STATE, d), cands))(desired)
+    np.testing.assert_allclose(sv.objective[0], s.objective, rtol=1e-12)
+    s_neg = score(make_problem(ctrl.spec, STATE, -DESIRED), cands)
+    np.testing.assert_allclose(sv.objective[1], s_neg.objective, rtol=1e-12)
+
+
 def test_controller_gradients_raise_a_clear_error_and_objective_is_differentiable():
     ctrl = dj.NewController(OBJ, PAIRS, obstacles=TABLE)
     with pytest.raises(ValueError, match="controller_objective"):
