@@ -207,6 +207,17 @@ def loop_objective2(
     return f2
 
 
+def _cast_spec(spec: NewControllerSpec, dtype: Any) -> NewControllerSpec:
+    """``spec`` with its parameters and obstacles in ``dtype`` (the points' dtype, in which
+    :func:`loop_objective2` and the controller's search compute)."""
+    return dataclasses.replace(
+        spec,
+        params=cast_floats(spec.params, dtype),
+        obstacles=cast_floats(spec.obstacles, dtype),
+        gripper_obstacles=cast_floats(spec.gripper_obstacles, dtype),
+    )
+
+
 def _search_reach(spec: NewControllerSpec, state: ObjectState, radius: Any) -> Array:
     """(P,) metres: how far each point can move in one step (``dt``) under any twist the new
     controller's search evaluates (:func:`~dirigid_jax.models.reach_bound`). Every such twist
@@ -256,12 +267,7 @@ def _new_control_core(
     decided beforehand (by :func:`screened_stretch`, in a program of its own)."""
     state, desired, weights = _not_differentiable((state, desired, weights))
     dtype = state.points.dtype
-    spec = dataclasses.replace(
-        spec,
-        params=cast_floats(spec.params, dtype),
-        obstacles=cast_floats(spec.obstacles, dtype),
-        gripper_obstacles=cast_floats(spec.gripper_obstacles, dtype),
-    )
+    spec = _cast_spec(spec, dtype)
     desired, weights, x_init = cast_floats((desired, weights, warm_start), dtype)
     # None (the wrapper's defaults): made in the program, so that the validated call makes and
     # transfers no host arrays for them. The barrier keeps XLA from folding the constants into

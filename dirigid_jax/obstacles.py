@@ -571,6 +571,12 @@ def near_capacities(num_points: int) -> tuple[int, ...]:
     return (1 << ((num_points // 4).bit_length() - 1),)
 
 
+def _may_reach(sdf: Array, reach: Array) -> Array:
+    """The near test of :func:`near_points` (and of the scoring's near list): a signed distance
+    within the reach bound, with a relative margin of 1e-3 and 1e-9 m for rounding."""
+    return sdf <= reach * (1.0 + 1e-3) + 1e-9
+
+
 @pytree_dataclass
 class NearPoints:
     """The points that may reach an obstacle within one step, compacted (:func:`near_points`).
@@ -606,7 +612,7 @@ def near_points(
     are gathered into the smallest capacity of :func:`near_capacities` that holds them all.
     """
     num_p = points_t.shape[1]
-    near = terms[2] <= reach * (1.0 + 1e-3) + 1e-9
+    near = _may_reach(terms[2], reach)
     count = jnp.sum(near.astype(jnp.int32))
     caps = near_capacities(num_p)
     level = jnp.where(count == 0, 0, 1 + sum((count > k).astype(jnp.int32) for k in caps))

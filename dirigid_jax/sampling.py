@@ -15,7 +15,6 @@ the samples let it start away from zero motion, where the one-step objective can
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any
 
@@ -24,10 +23,10 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from dirigid_jax import _checks
-from dirigid_jax._math import cast_floats, safe_norm, safe_normalize
+from dirigid_jax._math import safe_norm, safe_normalize
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import ConstraintSet, max_violation
-from dirigid_jax.controllers import NewController, _motion, loop_objective2
+from dirigid_jax.controllers import NewController, _cast_spec, _motion, loop_objective2
 from dirigid_jax.models import ObjectState, check_state
 from dirigid_jax.optimize import projected_gradient
 from dirigid_jax.projection import FEASIBILITY_TOL, LOOP_PROJECTOR, project_in_jit
@@ -115,10 +114,7 @@ def sampling_control(
     # terms and the points that can reach an obstacle within the step made once, here, instead
     # of at every evaluation (the same values as controller_objective squared inside the
     # velocity ball, where the loop evaluates it).
-    dtype = state.points.dtype
-    cast = dataclasses.replace(
-        spec, params=cast_floats(spec.params, dtype), obstacles=cast_floats(spec.obstacles, dtype)
-    )
+    cast = _cast_spec(spec, state.points.dtype)
     f2 = loop_objective2(cast, state, problem.desired, problem.weights, c.radius)
 
     def project(x: Array) -> tuple[Array, Array]:

@@ -39,7 +39,7 @@ from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import ConstraintSet, build_constraints_core, violations
 from dirigid_jax.controllers import NewControllerSpec, screened_stretch
 from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state, reach_bound
-from dirigid_jax.obstacles import as_primitives, point_terms, project_given
+from dirigid_jax.obstacles import _may_reach, as_primitives, point_terms, project_given
 
 __all__ = [
     "DEFAULT_KERNEL",
@@ -107,7 +107,7 @@ def _near_mask(spec: NewControllerSpec, state: ObjectState) -> Bool[Array, " P"]
     sdf = jnp.min(jnp.stack([jax.vmap(p.sdf)(state.points) for p in prims]), axis=0)
     speed = spec.settings.radius * (1.0 + 1e-3) + FEASIBLE_TOL
     reach = reach_bound(spec.params, spec.obj, state, speed) * spec.settings.dt
-    return sdf <= reach * (1.0 + 1e-3) + 1e-9
+    return _may_reach(sdf, reach)
 
 
 def make_problem(
