@@ -152,33 +152,18 @@ def run(args: argparse.Namespace) -> dict:
                 n_k = min(max_n, 1 << 20 if gpu else 1 << 16) if not quick else ns[-1]
                 cands = jnp.asarray(0.15 * rng.standard_normal((n_k, 2, 6)), dtype)
                 chunk = default_chunk() if not gpu else min(n_k, 1 << 16)
-                # Pallas compiles on a GPU only (on the CPU it is interpreted: tests, not speed);
-                # it makes no (chunk, P) array, so it takes the whole batch as one chunk.
-                kernels = [k for k in KERNELS if gpu or k != "pallas"]
-                fns = {
-                    k: (
-                        lambda k=k: score(
-                            problem, cands, chunk=n_k if k == "pallas" else chunk, kernel=k
-                        )
-                    )
-                    for k in kernels
-                }
-                ref = score(problem, cands, chunk=chunk, kernel="cpu").objective
-                diffs = {
-                    k: float(jnp.max(jnp.abs(fns[k]().objective - ref) / (jnp.abs(ref) + 1e-6)))
-                    for k in kernels
-                }
-                times = _timing.round_robin(fns, 3 if quick else 7, inner=1)
+                fa, fb = (
+                    (lambda k=k: score(problem, cands, chunk=chunk, kernel=k)) for k in KERNELS
+                )
+                ta, tb = _timing.paired_samples(fa, fb, 3 if quick else 7)
                 row["kernels"] = {
                     "n": n_k,
                     "chunk": chunk,
-                    **{f"{k}_candidates_per_s": n_k / float(np.median(times[k])) for k in kernels},
                     **{
-                        f"{k}_over_fused": float(np.median(times["fused"]) / np.median(times[k]))
-                        for k in kernels
-                        if k != "fused"
+                        f"{k}_candidates_per_s": n_k / float(np.median(t))
+                        for k, t in zip(KERNELS, (ta, tb), strict=True)
                     },
-                    "max_relative_objective_difference_vs_cpu": diffs,
+                    f"{KERNELS[1]}_over_{KERNELS[0]}": float(np.median(ta) / np.median(tb)),
                 }
                 print(f"  kernels at N={n_k}: {row['kernels']}", flush=True)
                 if not quick:

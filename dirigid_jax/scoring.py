@@ -25,7 +25,6 @@ than that reach.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any
 
@@ -46,7 +45,6 @@ __all__ = [
     "DEFAULT_KERNEL",
     "FEASIBLE_TOL",
     "KERNELS",
-    "PALLAS_CHUNK",
     "Scores",
     "ScoringProblem",
     "arithmetic_flops",
@@ -253,7 +251,7 @@ def problem_core(
     )
 
 
-KERNELS = ("fused", "cpu", "pallas")
+KERNELS = ("fused", "cpu")
 
 
 # The kernel :func:`score` uses when given none, on every backend. "cpu" was written for XLA's CPU
@@ -265,7 +263,6 @@ DEFAULT_KERNEL = "cpu"
 
 CPU_CHUNK = 256  # candidates per chunk on the CPU
 CHUNK = 8192  # candidates per chunk on a GPU or TPU
-PALLAS_CHUNK = 1 << 20  # the "pallas" kernel's default: memory O(chunk * near points) only
 
 
 def default_chunk(backend: str | None = None) -> int:
@@ -308,19 +305,6 @@ def _velocities(problem: ScoringProblem, twists: Array) -> list[Array]:
     return comps
 
 
-def _restrict(problem: ScoringProblem, idx: Array) -> ScoringProblem:
-    """The per-point terms :func:`_velocities` reads, at the points ``idx`` only."""
-    pr = problem
-    return dataclasses.replace(
-        pr,
-        dhat=pr.dhat[:, idx],
-        dvalid=pr.dvalid[:, idx],
-        rho=pr.rho[:, idx],
-        trans=pr.trans[:, idx],
-        rot_map=pr.rot_map[:, :, idx],
-    )
-
-
 def _sum3(xs: list[Array]) -> Array:
     """x + y + z of the three components, in that order."""
     return xs[0] + xs[1] + xs[2]
@@ -339,28 +323,18 @@ def _chunk(
       projection on (3, C, K) component arrays. XLA's CPU reductions over short axes are slow:
       against the kernel before it (matrix products for the contractions, reductions as in
       "fused"), rope 39 in float32 scored 1.6-1.9x faster without obstacles and 1.06-1.14x with a
-      table under it, cloth 30 x 50 1.9-2.9x and 1.2-1.4x (docs/library.md);
-    * ``"pallas"``: as ``"cpu"``, with the far points' objective from one Pallas kernel
-      (:mod:`dirigid_jax._score_pallas`: no (C, P) array in device memory) and the model's
-      velocities of the near points alone for the projection. Compiled on a GPU (Triton); on the
-      CPU Pallas interprets it, for tests only.
+      table under it, cloth 30 x 50 1.9-2.9x and 1.2-1.4x (docs/library.md).
     """
     pr = problem
     if kernel is None:
         kernel = DEFAULT_KERNEL
     if kernel not in KERNELS:
         raise ValueError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
-    pallas = kernel == "pallas"
-    cpu = kernel == "cpu" or pallas
-    if pallas:
-        from dirigid_jax._score_pallas import far_objective  # Pallas loads on first use only
-
-        e2 = far_objective(pr, twists)
-    elif cpu:
-        comps = _velocities(pr, twists)
+    cpu = kernel == "cpu"
+    comps = _velocities(pr, twists)
+    if cpu:
         e2 = _sum3([(comps[k] - pr.desired[None, :, k]) ** 2 for k in range(3)]) @ pr.far_weights
     else:
-        comps = _velocities(pr, twists)
         e2 = _sum3(
             [
                 jnp.sum(pr.far_weights[None, :] * (comps[k] - pr.desired[None, :, k]) ** 2, axis=1)
@@ -372,10 +346,7 @@ def _chunk(
         idx = jnp.maximum(pr.near, 0)
         w_near = jnp.where(pr.near >= 0, pr.weights[idx], 0.0)
         if cpu:
-            if pallas:  # the model's velocities of the near points alone
-                pd = jnp.stack(_velocities(_restrict(pr, idx), twists))  # (3, C, K)
-            else:
-                pd = jnp.stack([comps[k][:, idx] for k in range(3)])  # (3, C, K)
+            pd = jnp.stack([comps[k][:, idx] for k in range(3)])  # (3, C, K)
             one = jax.vmap(project_given, in_axes=(None, 1, 1, None, 0, 1), out_axes=1)
             proj = jax.vmap(one, in_axes=(None, None, 1, None, None, None), out_axes=1)(
                 pr.obstacles, pr.points[idx].T, pd, pr.dt, pr.near_inside, pr.near_normal.T
@@ -451,17 +422,15 @@ def score(
     """Score N candidate twists (N, G, 6) (or (N, 6G)) in one jitted call (see the module).
 
     ``chunk``: candidates evaluated at a time (memory O(chunk * P)); None: :func:`default_chunk`.
-    ``kernel``: how a chunk is evaluated, ``"cpu"`` (the default, on every backend),
-    ``"fused"`` or ``"pallas"`` (for GPUs, see :func:`_chunk`); all give the same scores to
-    rounding. With ``"pallas"`` no (chunk, P) array is made, and ``chunk`` None means
-    ``PALLAS_CHUNK``."""
+    ``kernel``: how a chunk is evaluated, ``"cpu"`` (the default, on every backend) or
+    ``"fused"``; both give the same scores to rounding."""
     if not isinstance(problem, ScoringProblem):
         raise ValueError(f"problem: expected a ScoringProblem, got {type(problem).__name__}")
     if kernel is not None and kernel not in KERNELS:
         raise ValueError(f"kernel: expected None or one of {KERNELS}, got {kernel!r}")
     c = _candidates(problem, candidates)
     if chunk is None:
-        chunk = PALLAS_CHUNK if kernel == "pallas" else default_chunk()
+        chunk = default_chunk()
     ch = _checks.integer_setting("chunk", chunk, 1)
     return _score_jit(problem, c, chunk=ch, kernel=kernel)
 
