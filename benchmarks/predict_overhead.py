@@ -23,7 +23,10 @@ of making the same prediction are sampled round-robin, every call blocked on its
   transferred);
 - ``bare_fresh`` / ``validated_fresh``: ``bare`` and ``validated`` given a new JAX array on every
   call (drawn from a pool made beforehand), so that nothing a first read of an array caches on it
-  (NumPy's view of a CPU array) is reused.
+  (NumPy's view of a CPU array) is reused;
+- ``validated_read``: ``validated_fresh`` with every array of its pool read once by NumPy
+  beforehand, as a caller that has looked at its twist leaves it (off the CPU, JAX then keeps a
+  host copy on the array, which :func:`dirigid_jax.predict` checks instead of the flag).
 
 Medians in microseconds and the ratios to ``bare``.
 """
@@ -90,6 +93,10 @@ def main(argv=None) -> int:
             k: iter([jnp.asarray(tw_np.copy()) for _ in range(3 + 5 * repeats)])
             for k in ("bare_fresh", "validated_fresh")
         }
+        read_before = [jnp.asarray(tw_np.copy()) for _ in range(3 + 5 * repeats)]
+        for x in read_before:
+            np.asarray(x)  # each read once by NumPy beforehand
+        pools["validated_read"] = iter(read_before)
         fns = {
             "bare_defaults": lambda: bare(params, obj, state, tw),
             "bare": lambda: bare(params, obj, state, tw, None, dt),
@@ -102,6 +109,7 @@ def main(argv=None) -> int:
             "validated_fresh": lambda: dj.predict(
                 params, obj, state, next(pools["validated_fresh"])
             ),
+            "validated_read": lambda: dj.predict(params, obj, state, next(pools["validated_read"])),
         }
         samples = _timing.round_robin(fns, repeats)
         med = {k: float(np.median(v)) * 1e6 for k, v in samples.items()}

@@ -61,7 +61,13 @@ def case(kind: str, dtype: np.dtype, obstacles: bool):
     pts = rest_pos * 0.98 + 0.002 * rng.standard_normal(rest_pos.shape)
     obj = dj.DeformableObject.create(rest, grasp)
     pairs = dj.stretching_pairs(rest_pos, rest, grasp)
-    obs = (ob.Plane([0, 0, float(pts[:, 2].min()) - 0.003], [0, 0, 1]),) if obstacles else ()
+    obs: tuple = ()
+    if obstacles:
+        # Lying flat 0.1 mm above a table: every point within one step's reach of it, so the
+        # projection runs on all of them (a table 3 mm below the noisy points, as before stop
+        # 42, was out of every point's reach once the reach became per point at stop 41).
+        pts[:, 2] = float(pts[:, 2].mean())
+        obs = (ob.Plane([0, 0, float(pts[0, 2]) - 1e-4], [0, 0, 1]),)
     settings = dj.ConstraintSettings(dt=0.01, dq_max=0.002, l_c=0.023, gamma_s=1.1, s_s=0.4)
     ctrl = dj.NewController(obj, pairs, obstacles=obs, gripper_obstacles=(), settings=settings)
     c = lambda a: np.asarray(a, dtype=dtype)  # noqa: E731

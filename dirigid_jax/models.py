@@ -478,8 +478,11 @@ def _run_checked(
     after 30 of the call's 110 us) the check overlaps it; small programs run on the calling
     thread before the dispatch returns (rope 39: after 39 of 42 us), so there it follows the
     call. A non-finite twist raises before anything is returned, and its
-    result is dropped. A concrete JAX twist elsewhere (a GPU) is checked inside the same
-    compiled call. Inside an outer ``jit``/``vmap`` the check steps aside. The arguments are
+    result is dropped. A concrete JAX twist elsewhere (a GPU) is checked on the host copy JAX
+    keeps on an array once it has been read, where there is one; otherwise inside the same
+    compiled call, its flag read back. (Reading an unread twist back before the call instead
+    cost 1.21x the bare call on one H100 and 4.3x on another, stop 42, the flag 1.44x and
+    1.45x.) Inside an outer ``jit``/``vmap`` the check steps aside. The arguments are
     named, not packed (``*args``): on a rope's call of ~25 us every step of this path shows.
     """
     if isinstance(t, np.ndarray):
@@ -499,6 +502,14 @@ def _run_checked(
         if not _checks.all_finite(np.asarray(t)):
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return out
+    cached = getattr(t, "_npy_value", None)  # the host copy JAX keeps after a first read
+    if isinstance(cached, np.ndarray):
+        # Off the host, a twist read before (by the caller) is checked on its host copy, at no
+        # transfer: on one H100 (stop 42, benchmarks/predict_overhead.py, a new twist every
+        # call) 1.21-1.29x the bare call, against 1.76-1.87x through the flag.
+        if not _checks.all_finite(cached):
+            raise ValueError(f"{name}: expected finite values, found NaN or inf")
+        return plain(params, obj, state, t, obstacles, dt)
     host_flag = _host_flag_works(platform)
     out, ok = checked[host_flag](params, obj, state, t, obstacles, dt)
     if isinstance(ok, jax.core.Tracer):

@@ -57,14 +57,15 @@ def test_directional_jacobian_rejects(rope, over, match):
         dj.directional_rigidity_jacobian(**_args(rope, **over))
 
 
-@pytest.mark.parametrize("path", ["in_place", "host_flag", "read"])
+@pytest.mark.parametrize("path", ["in_place", "host_copy", "host_flag", "read"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
     """A JAX-array twist on the CPU is read in place by NumPy while the call runs (the default here);
-    off the host (forced below, as on a GPU) it is checked inside the compiled call and its flag
-    read back (written into host memory by the program, or -- where a platform cannot -- read
-    back as an ordinary array). Every path: NaN or inf raises for predict and batch_predict, a
-    finite twist gives the NumPy twist's answer; under an outer jit the check steps aside."""
+    off the host (forced below, as on a GPU) one read before is checked on the host copy JAX
+    keeps on it, any other inside the compiled call and its flag read back (written into host
+    memory by the program, or -- where a platform cannot -- read back as an ordinary array).
+    Every path: NaN or inf raises for predict and batch_predict, a finite twist gives the NumPy
+    twist's answer; under an outer jit the check steps aside."""
     from dirigid_jax import models
 
     assert models._placement(jnp.zeros(2)) == ("cpu", True)  # the default path here
@@ -82,6 +83,13 @@ def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
         monkeypatch.setattr(models, "_placement", off_host)
     if path == "read":
         monkeypatch.setattr(models, "_host_flag_works", lambda platform: False)
+    flagged = []
+    for flag, fn in list(models._predict_checked_jit.items()):
+        monkeypatch.setitem(
+            models._predict_checked_jit,
+            flag,
+            lambda *a, fn=fn: (flagged.append(1), fn(*a))[1],
+        )
     pts, rest, grasp, pos, rot = rope
     obj = dj.DeformableObject.create(rest, grasp)
     state = dj.ObjectState.create(pts, pos, rot)
@@ -89,17 +97,29 @@ def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
     tw = np.full((2, 6), 0.01)
     tw_bad = tw.copy()
     tw_bad[1, 4] = bad
+    bad_one, bad_batch, good = (
+        jnp.asarray(tw_bad),
+        jnp.asarray(np.stack([tw, tw_bad])),
+        jnp.asarray(tw),
+    )
+    if path == "host_copy":  # read once before, as a GPU's read leaves an array: with the host
+        # copy JAX keeps on it (on the CPU NumPy views the buffer and JAX keeps no copy)
+        for x in (bad_one, bad_batch, good):
+            x._npy_value = np.array(x)
     with pytest.raises(ValueError, match="twist: expected finite"):
-        dj.predict(params, obj, state, jnp.asarray(tw_bad))
+        dj.predict(params, obj, state, bad_one)
     with pytest.raises(ValueError, match="twists: expected finite"):
-        dj.batch_predict(params, obj, state, jnp.asarray(np.stack([tw, tw_bad])))
+        dj.batch_predict(params, obj, state, bad_batch)
     np.testing.assert_array_equal(
-        np.asarray(dj.predict(params, obj, state, jnp.asarray(tw))),
+        np.asarray(dj.predict(params, obj, state, good)),
         np.asarray(dj.predict(params, obj, state, tw)),
     )
     traced = jax.jit(lambda t: dj.predict(params, obj, state, t))(jnp.asarray(tw_bad))
     assert not np.all(np.isfinite(np.asarray(traced)))
     assert len(calls) == (0 if path == "in_place" else 3)  # the forced path was taken
+    assert len(flagged) == (2 if path in ("host_flag", "read") else 0)  # the flag's program
+    if path == "host_copy":
+        assert isinstance(getattr(good, "_npy_value", None), np.ndarray)  # the copy was used
 
 
 def test_predict_plain_host_call_is_taken_only_where_the_general_path_changes_nothing(rope):
