@@ -262,16 +262,20 @@ DEFAULT_KERNEL = "cpu"
 
 
 CPU_CHUNK = 256  # candidates per chunk on the CPU
-CHUNK = 8192  # candidates per chunk on a GPU or TPU
+CHUNK = 1 << 16  # candidates per chunk on a GPU or TPU
 
 
 def default_chunk(backend: str | None = None) -> int:
-    """The chunk size :func:`score` uses when given none: 256 candidates on the CPU, 8192 on a
-    GPU or TPU. On the project's 2-core CPU, alternating chunk sizes in one process, 256 scored
-    1.1-1.24x the candidates per second of 8192 for ropes of 20-100 points without obstacles,
-    1.7-1.9x for cloth 15 x 25 and 30 x 50 with a table under them, 0.8-1.2x without
-    (``benchmarks/scoring.py`` records the sweep as ``chunks``). ``backend``: None for
-    :func:`jax.default_backend`."""
+    """The chunk size :func:`score` uses when given none: 256 candidates on the CPU, 65 536 on
+    a GPU or TPU. On the project's 2-core CPU, alternating chunk sizes in one process, 256
+    scored 1.1-1.24x the candidates per second of 8192 for ropes of 20-100 points without
+    obstacles, 1.7-1.9x for cloth 15 x 25 and 30 x 50 with a table under them, 0.8-1.2x without
+    (``benchmarks/scoring.py`` records the sweep as ``chunks``). On one H100 (stop 42, 2^20
+    float32 candidates) 65 536 scored 1.38-1.41x the rate of 8192 for rope 39, 1.12-1.14x for cloth
+    30 x 50 (``benchmarks/results/scoring_h100.json``), and with every rope point near a table
+    1.48x the rate of 16 384 and 1.97x that of 262 144; without obstacles larger chunks
+    scored more still (one chunk of 2^20: 1.23-1.37x), but a chunk's (chunk, P) arrays must fit in
+    the device's memory. ``backend``: None for :func:`jax.default_backend`."""
     backend = jax.default_backend() if backend is None else backend
     return CPU_CHUNK if backend == "cpu" else CHUNK
 

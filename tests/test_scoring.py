@@ -99,7 +99,7 @@ def test_each_kernel_equals_the_objective_one_by_one(obstacles, kernel):
 
 def test_default_chunk_by_backend_gives_the_same_scores():
     assert scoring.default_chunk("cpu") == scoring.CPU_CHUNK == 256
-    assert scoring.default_chunk("gpu") == scoring.CHUNK == 8192
+    assert scoring.default_chunk("gpu") == scoring.CHUNK == 65536
     assert scoring.default_chunk() == scoring.default_chunk(jax.default_backend())
     rng = np.random.default_rng(11)
     ctrl, state, desired, weights = _rope_problem(rng)
