@@ -39,7 +39,14 @@ from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import ConstraintSet, build_constraints_core, violations
 from dirigid_jax.controllers import NewControllerSpec, screened_stretch
 from dirigid_jax.models import DIRECTION_EPS, ObjectState, check_state, reach_bound
-from dirigid_jax.obstacles import _may_reach, as_primitives, point_terms, project_given
+from dirigid_jax.obstacles import (
+    Plane,
+    _may_reach,
+    as_primitives,
+    point_terms,
+    project_given,
+    project_given_planes,
+)
 
 __all__ = [
     "DEFAULT_KERNEL",
@@ -351,10 +358,15 @@ def _chunk(
         w_near = jnp.where(pr.near >= 0, pr.weights[idx], 0.0)
         if cpu:
             pd = jnp.stack([comps[k][:, idx] for k in range(3)])  # (3, C, K)
-            one = jax.vmap(project_given, in_axes=(None, 1, 1, None, 0, 1), out_axes=1)
-            proj = jax.vmap(one, in_axes=(None, None, 1, None, None, None), out_axes=1)(
-                pr.obstacles, pr.points[idx].T, pd, pr.dt, pr.near_inside, pr.near_normal.T
-            )
+            args = (pr.points[idx].T, pd, pr.dt, pr.near_inside, pr.near_normal.T)
+            proj: Any  # three (C, K) components
+            if all(isinstance(q, Plane) for q in pr.obstacles):  # tables: elementwise Eq. 9
+                proj = project_given_planes(pr.obstacles, *args)
+            else:
+                one = jax.vmap(project_given, in_axes=(None, 1, 1, None, 0, 1), out_axes=1)
+                proj = jax.vmap(one, in_axes=(None, None, 1, None, None, None), out_axes=1)(
+                    pr.obstacles, *args
+                )
             d_near = pr.desired[idx].T
             e2 = e2 + _sum3([(proj[k] - d_near[k][None, :]) ** 2 for k in range(3)]) @ w_near
         else:

@@ -369,3 +369,34 @@ def test_runs_of_one_primitive_type_match_the_brute_force_union():
         atol=1e-5,
         rtol=1e-5,
     )
+
+
+def test_half_space_projection_on_components_equals_the_general_one():
+    """``project_given_planes`` (the scoring's elementwise Eq. 9 for tables and walls) gives
+    :func:`project_given`'s velocities: one plane and three (two of them parallel, so entries
+    tie and the first plane must win), points outside, on and inside, velocities toward, along
+    (rate 0) and away from the planes, and zero."""
+    from dirigid_jax.obstacles import point_terms, project_given, project_given_planes
+
+    rng = np.random.default_rng(42)
+    floor = ob.Plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+    twin = ob.Plane([0.0, 0.0, 0.0], [0.0, 0.0, 2.0])  # the same half-space: ties
+    wall = ob.Plane([0.3, 0.0, 0.0], [-1.0, 0.2, 0.1])
+    points = rng.uniform([-0.1, -0.2, -0.01], [0.4, 0.2, 0.05], (40, 3))
+    points[:4, 2] = 0.0  # on the floor
+    vel = rng.standard_normal((25, 40, 3))
+    vel[0] = 0.0
+    vel[1, :, 2] = 0.0  # along the floor
+    vel[2] *= 50.0  # steps that cross within dt
+    dt = 0.01
+    for planes in ((floor,), (floor, twin, wall), (wall, floor)):
+        inside, n_in = jax.vmap(point_terms, in_axes=(None, 0))(planes, jnp.asarray(points))
+        general = jax.vmap(
+            jax.vmap(project_given, in_axes=(None, 0, 0, None, 0, 0)),
+            in_axes=(None, None, 0, None, None, None),
+        )(planes, jnp.asarray(points), jnp.asarray(vel), dt, inside, n_in)
+        comps = project_given_planes(
+            planes, jnp.asarray(points.T), jnp.asarray(np.moveaxis(vel, -1, 0)), dt, inside, n_in.T
+        )
+        np.testing.assert_allclose(np.stack(comps, -1), general, rtol=1e-12, atol=1e-15)
+        assert np.any(np.asarray(general) != vel)  # the projection acted somewhere

@@ -318,3 +318,27 @@ def test_non_finite_jax_candidates_are_infeasible_and_never_best():
     assert int(s.best) not in (best, (best + 1) % 12) and np.isfinite(float(s.best_objective))
     keep = np.setdiff1d(np.arange(12), [best, (best + 1) % 12])
     np.testing.assert_array_equal(np.asarray(s.objective)[keep], np.asarray(clean.objective)[keep])
+
+
+@pytest.mark.parametrize("kernel", scoring.KERNELS)
+def test_scores_over_tables_and_walls_equal_the_objective_one_by_one(kernel):
+    # Obstacles that are all half-spaces take the CPU kernel's elementwise Eq. 9
+    # (obstacles.project_given_planes); a table 1 mm under the lowest point and a wall beside
+    # the rope put points within a step's reach of both.
+    rng = np.random.default_rng(5)
+    pts, rest, grasp, pos, rot = rope_case(rng, num_points=14)
+    pos = pts[[0, -1]] + 0.001 * rng.standard_normal((2, 3))
+    obj = dj.DeformableObject.create(rest, grasp)
+    pairs = dj.stretching_pairs(dj.rope_rest_positions(14, 0.02), rest, grasp)
+    table = ob.Plane([0, 0, pts[:, 2].min() - 0.001], [0, 0, 1])
+    wall = ob.Plane([pts[:, 0].max() + 0.001, 0, 0], [-1, 0, 0])
+    ctrl = dj.NewController(obj, pairs, obstacles=(table, wall), settings=SETTINGS)
+    state = dj.ObjectState.create(pts, pos, rot)
+    desired = 0.05 * rng.standard_normal(pts.shape)
+    problem = make_problem(ctrl.spec, state, desired)
+    assert int(np.sum(np.asarray(problem.near) >= 0)) >= 2
+    cands = _candidates(rng, 2, 37, scale=0.15)
+    cands[1, :, 2] = -0.2  # straight down into the table
+    obj_k, _ = jax.jit(lambda b: scoring._chunk(problem, b, kernel))(jnp.asarray(cands))
+    e = _objectives(ctrl, state, desired, None, cands)
+    np.testing.assert_allclose(obj_k, e, rtol=1e-12, atol=1e-14)
