@@ -20,9 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _timing
-from scoring import case
-
-from dirigid_jax import scoring
+from scoring import case, chunk_sweep
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,16 +39,10 @@ def main(argv: list[str] | None = None) -> int:
             rng = np.random.default_rng(1)
             cands = jnp.asarray(0.15 * rng.standard_normal((n, 2, 6)), jnp.float32)
             sizes = (1 << 14, 1 << 16, 1 << 18) if obstacles else (1 << 16, 1 << 18, 1 << 20, n)
-            fns = {
-                str(c): (lambda c=c: scoring.score(problem, cands, chunk=c))
-                for c in sorted({min(c, n) for c in sizes})
-            }
-            times = _timing.round_robin(fns, 3 if args.quick else 7, inner=1)
-            row = {
-                "obstacles": obstacles,
-                "n": n,
-                "candidates_per_s": {k: n / float(np.median(v)) for k, v in times.items()},
-            }
+            sweep = chunk_sweep(
+                problem, cands, 3 if args.quick else 7, sorted({min(c, n) for c in sizes})
+            )
+            row = {"obstacles": obstacles, "n": n, "candidates_per_s": sweep["candidates_per_s"]}
             print(row, flush=True)
             out["rows"].append(row)
     _timing.write_json(args.out, out)

@@ -544,8 +544,8 @@ def project_given_planes(
     :func:`project_given` (the earliest entry over the planes, the first plane on ties), written
     elementwise: XLA's CPU code runs them as vector loops, where the general path's vmapped dot
     products become scalar ones. Batched scoring of a cloth 30 x 50 lying on a table (every
-    point near it): the chunk 0.42x as long, rope 39 0.68x, the same objectives to the bit
-    (stop 42, *probe*)."""
+    point near it), 256 candidates, alternated against the vmapped form in one process: the
+    chunk 0.43x as long, rope 39 0.81-0.83x, the same objectives to the bit (stop 42)."""
     lead = (1,) * (v_t.ndim - 2)  # the per-point arrays, broadcast over the candidate axes
     p_t = p_t.reshape((3, *lead, p_t.shape[-1]))
     n_in_t = n_in_t.reshape((3, *lead, n_in_t.shape[-1]))
