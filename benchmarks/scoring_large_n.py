@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.max_log_n = 12
+    if not 1 <= args.max_log_n <= 30:
+        ap.error(f"--max-log-n: expected an integer from 1 to 30, got {args.max_log_n}")
     out: dict = {"machine": _timing.machine(), "rows": []}
     for obstacles in (False, True):
         _, _, _, problem, _ = case("rope", np.dtype(np.float32), obstacles)
