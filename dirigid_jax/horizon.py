@@ -351,9 +351,9 @@ def task_candidates(task: Any, points: Any, candidates: int = 4) -> np.ndarray:
     ):
         raise ValueError(f"candidates: expected an integer >= 1, got {candidates!r}")
     s = task.spec
-    p = np.asarray(points, dtype=float)
-    if s.correspondence == FIXED:
+    if s.correspondence == FIXED:  # no read of the points (on a GPU a device-to-host copy)
         return np.arange(s.num_cover, dtype=np.int32)[:, None]
+    p = np.asarray(points, dtype=float)
     k = min(int(candidates), p.shape[0])
     return _nearest_k(task.correspondence_distances(p), k).astype(np.int32)
 
@@ -377,7 +377,9 @@ def so3_exp(omega: Float[Array, " 3"], h: Any) -> Float[Array, "3 3"]:
     k = jnp.stack(
         [jnp.stack([z, -w[2], w[1]]), jnp.stack([w[2], z, -w[0]]), jnp.stack([-w[1], w[0], z])]
     )
-    return jnp.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
+    eye = jnp.eye(3, dtype=w.dtype)
+    # [w]^2 = w w^T - |w|^2 I, elementwise (a 3 x 3 matrix product is a GPU kernel of its own).
+    return eye + a * k + b * (w[:, None] * w[None, :] - th2 * eye)
 
 
 def _ball_halfspace(x: Array, radius: Array, a: Array, b: Array) -> Array:
@@ -412,7 +414,9 @@ def feasible_twist(
     s = spec.settings
     dtype = u.dtype
     radius = jnp.asarray(s.radius, dtype)
-    prims = as_primitives(spec.gripper_obstacles)
+    # In the plan's dtype: float64 obstacles in a float32 plan were float64 arithmetic (and
+    # float64 matrix products, each a kernel of its own on a GPU) at every plan step.
+    prims = as_primitives(cast_floats(spec.gripper_obstacles, dtype))
     if not prims:
         return jax.vmap(lambda x: _ball_halfspace(x, radius, jnp.zeros(6, dtype), jnp.inf))(u)
 
@@ -696,29 +700,72 @@ def _within_speed_bound(cmd: np.ndarray, settings: Any) -> np.ndarray:
     return cmd * scale[:, None]
 
 
-def _as_input(x: Any, dtype: Any) -> Any:
-    """``x`` in ``dtype`` for the compiled call: host values stay on the host (NumPy, cast
-    there, moved with the call), JAX arrays stay where they are."""
-    if isinstance(x, jax.Array):
-        return jnp.asarray(x, dtype)
-    return np.asarray(x, dtype=np.dtype(dtype))
+_INFO_FIELDS = (
+    "cost_start",
+    "cost_end",
+    "seed",
+    "status",
+    "max_violation",
+    "stretching_active",
+    "predicted_task_cost",
+    "nonfinite_gradients",
+)
+
+
+def _pack_state(points: Any, gripper_pos: Any, gripper_rot: Any, warm: Any, dtype: Any) -> Any:
+    """The call's float inputs as one flat host vector in ``dtype`` (NumPy), which the compiled
+    call moves in one transfer; device arrays among them are read once (one synchronisation)."""
+    parts = jax.device_get((points, gripper_pos, gripper_rot, warm))
+    return np.concatenate([np.ravel(np.asarray(x, dtype=np.dtype(dtype))) for x in parts])
+
+
+def _unpack_state(flat: Array, num_p: int, num_g: int, horizon: int) -> tuple[Array, ...]:
+    sizes = (num_p * 3, num_g * 3, num_g * 9, horizon * num_g * 6)
+    shapes = ((num_p, 3), (num_g, 3), (num_g, 3, 3), (horizon, num_g, 6))
+    offsets = np.cumsum((0, *sizes))
+    return tuple(
+        flat[o : o + n].reshape(sh) for o, n, sh in zip(offsets, sizes, shapes, strict=False)
+    )
+
+
+def _pack_reply(cmd: Array, new_plan: Array, info: HorizonInfo) -> Array:
+    """The command, the plan and the info's scalars as one vector in the plan's dtype (its
+    integers are small, exact in float32): one device-to-host read per call, where a pytree
+    of ten leaves was ten (on a GPU each a synchronisation of its own)."""
+    dtype = new_plan.dtype
+    scalars = jnp.stack([jnp.asarray(getattr(info, f)).astype(dtype) for f in _INFO_FIELDS])
+    return jnp.concatenate([cmd.reshape(-1).astype(dtype), new_plan.reshape(-1), scalars])
+
+
+def _unpack_reply(
+    flat: np.ndarray, num_g: int, horizon: int, iterations: int
+) -> tuple[np.ndarray, np.ndarray, HorizonInfo]:
+    n_cmd, n_plan = num_g * 6, horizon * num_g * 6
+    cmd = flat[:n_cmd].reshape(num_g, 6)
+    new_plan = flat[n_cmd : n_cmd + n_plan].reshape(horizon, num_g, 6)
+    vals = dict(zip(_INFO_FIELDS, flat[n_cmd + n_plan :], strict=True))
+    for f in ("seed", "status", "nonfinite_gradients"):
+        vals[f] = np.int32(round(float(vals[f])))
+    vals["stretching_active"] = np.bool_(vals["stretching_active"] != 0)
+    return cmd, new_plan, HorizonInfo(**vals, iterations=iterations)
 
 
 def _replan_impl(
     spec: NewControllerSpec,
     settings: HorizonSettings,
     tc: TaskCost,
-    points: Array,
-    gripper_pos: Array,
-    gripper_rot: Array,
-    warm: Array,
+    flat_state: Array,
     key: Array,
     calls: Any,
-) -> tuple[Array, Array, HorizonInfo]:
-    """:func:`plan` at a state given as arrays, with the call's key ``fold_in(key, calls)``:
-    the controller's one compiled call per replanning step."""
-    state = ObjectState(points=points, gripper_pos=gripper_pos, gripper_rot=gripper_rot)
-    return plan(spec, settings, tc, state, warm, jax.random.fold_in(key, calls))
+) -> Array:
+    """:func:`plan` at a state given as one flat vector (:func:`_pack_state`: points, gripper
+    positions and rotations, warm plan), with the call's key ``fold_in(key, calls)``; the reply
+    packed by :func:`_pack_reply`: the controller's one compiled call per replanning step."""
+    num_g, num_p = spec.obj.grasp.shape
+    points, pos, rot, warm = _unpack_state(flat_state, num_p, num_g, settings.horizon)
+    state = ObjectState(points=points, gripper_pos=pos, gripper_rot=rot)
+    cmd, new_plan, info = plan(spec, settings, tc, state, warm, jax.random.fold_in(key, calls))
+    return _pack_reply(cmd, new_plan, info)
 
 
 _replan = jax.jit(_replan_impl, static_argnames=("settings",))
@@ -797,25 +844,23 @@ class HorizonController:
         dt = jnp.float32 if s.precision == "float32" else jnp.float64
         if dt == jnp.float64 and jnp.asarray(0.0, jnp.float64).dtype != jnp.float64:
             raise ValueError("precision: 'float64' needs jax_enable_x64")
-        # Host arrays go into the one compiled call as they are (moved with its dispatch, the
-        # key derived inside it): eager conversions, zeros and fold_in were each a device
-        # operation of their own, and on a GPU each a launch or a transfer.
-        points, pos, rot = (
-            _as_input(x, dt) for x in (state.points, state.gripper_pos, state.gripper_rot)
-        )
+        # No eager device operation: the state is read to the host (once, where it lives on a
+        # device), packed there with the warm plan and moved with the one compiled call, which
+        # derives the key; eager conversions, zeros and fold_in were each a device operation of
+        # their own, and on a GPU each a launch or a transfer.
+        flat = _pack_state(state.points, state.gripper_pos, state.gripper_rot, self._plan, dt)
+        points = flat[: state.points.size].reshape(state.points.shape)
         if self.task is None:
             if desired is None:
                 raise ValueError("desired: a horizon controller without a task needs it")
-            tc = tracking_cost(jnp.asarray(points), desired, weights)
+            tc = tracking_cost(points, desired, weights)
         else:
             tc = self._task_cost(points)  # candidates searched in the plan's precision
-        warm = _as_input(self._plan, dt)
-        out = call_with_cpu_options(
-            _replan_cpu, _replan, spec, s, tc, points, pos, rot, warm, self._key, self._calls
+        out = call_with_cpu_options(_replan_cpu, _replan, spec, s, tc, flat, self._key, self._calls)
+        # One device-to-host read for the command, the plan and the info's scalars.
+        cmd, new_plan, host = _unpack_reply(
+            np.asarray(out), spec.obj.grasp.shape[0], s.horizon, s.iterations
         )
-        # One device-to-host transfer for the command, the plan and the info's scalars (on a
-        # GPU each separate read is a synchronisation of its own).
-        cmd, new_plan, host = jax.device_get(out)
         cmd = _within_speed_bound(np.asarray(cmd, dtype=float), spec.settings)
         self._calls += 1
         self._plan = np.asarray(new_plan, dtype=float)

@@ -277,10 +277,12 @@ def default_chunk(backend: str | None = None) -> int:
     a GPU or TPU. On the project's 2-core CPU, alternating chunk sizes in one process, 256
     scored 1.1-1.24x the candidates per second of 8192 for ropes of 20-100 points without
     obstacles, 1.7-1.9x for cloth 15 x 25 and 30 x 50 with a table under them, 0.8-1.2x without
-    (``benchmarks/scoring.py`` records the sweep as ``chunks``). On one H100 (stop 42, 2^20
-    float32 candidates) 65 536 scored 1.38-1.41x the rate of 8192 for rope 39, 1.12-1.14x for cloth
-    30 x 50 (``benchmarks/results/scoring_h100.json``), and with every rope point near a table
-    1.48x the rate of 16 384 and 1.97x that of 262 144; without obstacles larger chunks
+    (``benchmarks/scoring.py`` records the sweep as ``chunks``). On one H100 (stop 43, 2^20
+    float32 candidates, ``benchmarks/results/scoring_h100.json``) 65 536 scored 1.60x the rate
+    of 8192 for rope 39 and 1.15x for cloth 30 x 50 without obstacles, 1.57x for the rope with
+    every point near a table, but 0.86x for the cloth with the table (stop 42, another card:
+    1.38-1.41x and 1.12-1.14x without obstacles; with the table the rope 1.48x the rate of
+    16 384 and 1.97x that of 262 144); without obstacles larger chunks
     scored more still (one chunk of 2^20: 1.23-1.37x), but a chunk's (chunk, P) arrays must fit in
     the device's memory. ``backend``: None for :func:`jax.default_backend`."""
     backend = jax.default_backend() if backend is None else backend

@@ -328,6 +328,11 @@ def test_horizon_controller_call_is_the_plan_at_its_state():
         np.testing.assert_array_equal(h._plan, ref_plan)
         assert info["objective_end"] == float(ref_info.cost_end)
         assert h.last_info is not None and float(h.last_info.cost_end) == info["objective_end"]
+        # Every field of the info comes back through the call's one packed reply unchanged.
+        for f in hz._INFO_FIELDS:
+            got, want = getattr(h.last_info, f), np.asarray(getattr(ref_info, f))
+            assert np.asarray(got).dtype.kind == want.dtype.kind, f
+            assert got == want, (f, got, want)
         warm = jnp.asarray(ref_plan, jnp.float32)
 
 
