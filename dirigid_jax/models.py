@@ -601,8 +601,9 @@ def _plain_host_call(
 ) -> bool:
     """Whether :func:`predict`'s arguments are the common case that every check of the general
     path would pass unchanged: a model, an object and a state of matching shapes, a concrete
-    float JAX twist of shape (G, 6) in host memory (JAX's default backend the CPU,
-    :func:`_host_default`), no obstacles and a positive finite Python float ``dt``. Then only
+    float twist of shape (G, 6) in host memory (a NumPy array, or a JAX array where JAX's
+    default backend is the CPU, :func:`_host_default`), no obstacles and a positive finite
+    Python float ``dt``. Then only
     the twist's values remain to be checked (after the call is dispatched, as
     :func:`_run_checked` does). One function of plain comparisons instead of five checks: on a
     rope's call of ~25 us, run right after the compiled program has had the caches, the general
@@ -614,8 +615,10 @@ def _plain_host_call(
         and isinstance(params, (DirectionalRigidity, DiminishingRigidity))
         and type(obj) is DeformableObject
         and type(state) is ObjectState
-        and isinstance(twist, jax.Array)
-        and not isinstance(twist, jax.core.Tracer)
+        and (
+            type(twist) is np.ndarray
+            or (isinstance(twist, jax.Array) and not isinstance(twist, jax.core.Tracer))
+        )
         and twist.dtype.kind == "f"
     ):
         return False
@@ -625,7 +628,7 @@ def _plain_host_call(
         and state.points.shape == (num_p, 3)
         and state.gripper_pos.shape == (num_g, 3)
         and state.gripper_rot.shape == (num_g, 3, 3)
-        and _host_default()
+        and (type(twist) is np.ndarray or _host_default())
     )
 
 

@@ -122,11 +122,16 @@ def test_non_finite_jax_twist_is_rejected(rope, bad, path, monkeypatch):
         assert isinstance(getattr(good, "_npy_value", None), np.ndarray)  # the copy was used
 
 
+class _NdarraySubclass(np.ndarray):
+    """Any NumPy subclass goes predict's general way (its shortcut takes plain arrays only)."""
+
+
 def test_predict_plain_host_call_is_taken_only_where_the_general_path_changes_nothing(rope):
     """predict's shortcut (:func:`models._plain_host_call`) takes exactly the common case -- a
-    concrete float JAX twist of shape (G, 6) on the CPU backend, no obstacles, a positive finite
-    Python float dt, shapes that match -- and gives the general path's answer to the bit; every
-    other input goes the general way (and its errors), NaN and inf raise either way."""
+    float twist of shape (G, 6) in host memory (NumPy, or concrete JAX on the CPU backend), no
+    obstacles, a positive finite Python float dt, shapes that match -- and gives the general
+    path's answer to the bit; every other input goes the general way (and its errors), NaN and
+    inf raise either way."""
     pts, rest, grasp, pos, rot = rope
     obj = dj.DeformableObject.create(rest, grasp)
     state = dj.ObjectState.create(pts, pos, rot)
@@ -147,10 +152,33 @@ def test_predict_plain_host_call_is_taken_only_where_the_general_path_changes_no
         0.01,
     )
     np.testing.assert_array_equal(np.asarray(dj.predict(params, obj, state, tw)), general)
+    for tw_np in (np.asarray(tw), np.asarray(tw, np.float32)):  # NumPy twists: taken too
+        assert plain(params, obj, state, tw_np, None, 0.01)
+        general_np = models._run_checked(
+            "twist",
+            models._predict_jit,
+            models._predict_checked_jit,
+            tw_np,
+            params,
+            obj,
+            state,
+            None,
+            0.01,
+        )
+        np.testing.assert_array_equal(
+            np.asarray(dj.predict(params, obj, state, tw_np)), np.asarray(general_np)
+        )
+        for bad in (np.nan, np.inf, -np.inf):
+            t_bad = tw_np.copy()
+            t_bad[0, 2] = bad
+            with pytest.raises(ValueError, match="twist: expected finite"):
+                dj.predict(params, obj, state, t_bad)
     other = dj.ObjectState.create(pts[:-1], pos, rot)
     sphere = dj.obstacles.Sphere(center=np.zeros(3), radius=0.1)
     declined = [
-        (params, obj, state, np.asarray(tw), None, 0.01),  # NumPy twist
+        (params, obj, state, np.asarray(tw).astype(np.int64), None, 0.01),  # NumPy integer
+        (params, obj, state, np.asarray(tw).reshape(12), None, 0.01),  # NumPy (6G,)
+        (params, obj, state, np.asarray(tw).view(_NdarraySubclass), None, 0.01),  # a subclass
         (params, obj, state, tw.reshape(12), None, 0.01),  # (6G,)
         (params, obj, state, tw.astype(jnp.int32), None, 0.01),  # integer
         (params, obj, state, tw[:1], None, 0.01),  # one gripper short
