@@ -9,7 +9,11 @@ is timed (median of repeated calls after the compiling first one, blocked on the
 the default settings and variants of one setting each. Planning precision: float32 (the
 default) and float64 for the defaults. ``rolled`` keeps the rollout's loop rolled, which the
 default ``unroll`` does on the CPU only (there the two are the same program); ``dykstra`` runs
-the defaults with the projection backend ``"dykstra"`` (no host callback in the plan). Per scene
+the defaults with the projection backend ``"dykstra"`` (no host callback in the plan). For the
+defaults the row also gives ``plan_only_ms_median``: the compiled plan alone
+(:func:`dirigid_jax.horizon.plan` on device-resident inputs, compiled as the controller's call
+is), so that the call's host share (packing, transfers, the candidate search) is the difference
+``ms_per_call_median - plan_only_ms_median``. Per scene
 the JSON also gives the host-side work of one call, which every variant pays: the task's
 candidate search (``host_candidates_ms``, :func:`dirigid_jax.horizon.task_candidates`), and
 what building a whole task cost from scratch costs (``task_cost_build_ms``,
@@ -47,6 +51,29 @@ VARIANTS = {
     # Default settings with the controller's projection backend "dykstra" (no host callback).
     "dykstra": {"backend": "dykstra"},
 }
+
+
+def _plan_only_ms(ctrl, task, state, settings, repeats: int = 9) -> float:  # type: ignore[no-untyped-def]
+    """Median ms of :func:`dirigid_jax.horizon.plan` alone at ``state``: its inputs already on
+    the device in the plan's dtype (the task cost as the controller builds it), compiled with
+    the CPU options where the controller's call is."""
+    from dirigid_jax import _compile
+    from dirigid_jax.horizon import make_task_cost, plan
+    from dirigid_jax.tasks import field_grid
+
+    dtype = jnp.float32 if settings.precision == "float32" else jnp.float64
+    st = type(state)(
+        points=jnp.asarray(state.points, dtype),
+        gripper_pos=jnp.asarray(state.gripper_pos, dtype),
+        gripper_rot=jnp.asarray(state.gripper_rot, dtype),
+    )
+    grid = jnp.asarray(field_grid(task, fill="extend"))
+    tc = make_task_cost(task, st.points, settings.candidates, settings.temperature, grid)
+    warm = jnp.zeros((settings.horizon, st.gripper_pos.shape[0], 6), dtype)
+    key = jax.random.PRNGKey(0)
+    options = _compile.CPU_COMPILE_OPTIONS if _compile.cpu_options_apply() else None
+    fn = jax.jit(plan, static_argnames=("settings",), compiler_options=options)
+    return _timing.median_seconds(lambda: fn(ctrl.spec, settings, tc, st, warm, key), repeats) * 1e3
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.perf_counter()
                 h(state)
                 times.append(time.perf_counter() - t0)
+            extra: dict[str, float] = {}
+            if label == "default":
+                extra["plan_only_ms_median"] = _plan_only_ms(ctrl, task, state, settings)
             rows[label] = {
                 "settings": {
                     f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)
@@ -111,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
                 "first_call_s": first,
                 "ms_per_call_median": float(np.median(times) * 1e3),
                 "ms_per_call_min": float(np.min(times) * 1e3),
+                **extra,
             }
             print(f"{name} {label}: {rows[label]['ms_per_call_median']:.1f} ms", flush=True)
         # The host-side part of every call: the task cost's candidates (nearest points).
