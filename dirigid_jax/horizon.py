@@ -46,7 +46,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from dirigid_jax import _checks
-from dirigid_jax._compile import CPU_COMPILE_OPTIONS, call_with_cpu_options
+from dirigid_jax._compile import CPU_COMPILE_OPTIONS, _cpu_backend, call_with_cpu_options
 from dirigid_jax._math import cast_floats, safe_norm, safe_sqrt
 from dirigid_jax._pytree import pytree_dataclass, static_field
 from dirigid_jax.constraints import build_constraints_core, max_violation
@@ -714,12 +714,16 @@ _INFO_FIELDS = (
 
 def _pack_state(points: Any, gripper_pos: Any, gripper_rot: Any, warm: Any, dtype: Any) -> Any:
     """The call's float inputs as one flat host vector in ``dtype`` (NumPy), which the compiled
-    call moves in one transfer; device arrays among them are read once (one synchronisation)."""
-    parts = jax.device_get((points, gripper_pos, gripper_rot, warm))
+    call moves in one transfer. Off the CPU backend, device arrays among them are read together
+    (``jax.device_get``: one synchronisation); on it NumPy reads them in place, without that
+    pytree walk (~35 us per call here)."""
+    parts: Any = (points, gripper_pos, gripper_rot, warm)
+    if not _cpu_backend():
+        parts = jax.device_get(parts)
     return np.concatenate([np.ravel(np.asarray(x, dtype=np.dtype(dtype))) for x in parts])
 
 
-def _unpack_state(flat: Array, num_p: int, num_g: int, horizon: int) -> tuple[Array, ...]:
+def _unpack_state(flat: Any, num_p: int, num_g: int, horizon: int) -> tuple[Array, ...]:
     sizes = (num_p * 3, num_g * 3, num_g * 9, horizon * num_g * 6)
     shapes = ((num_p, 3), (num_g, 3), (num_g, 3, 3), (horizon, num_g, 6))
     offsets = np.cumsum((0, *sizes))
@@ -849,7 +853,8 @@ class HorizonController:
         # derives the key; eager conversions, zeros and fold_in were each a device operation of
         # their own, and on a GPU each a launch or a transfer.
         flat = _pack_state(state.points, state.gripper_pos, state.gripper_rot, self._plan, dt)
-        points = flat[: state.points.size].reshape(state.points.shape)
+        num_g, num_p = spec.obj.grasp.shape
+        points = _unpack_state(flat, num_p, num_g, s.horizon)[0]  # the points in plan precision
         if self.task is None:
             if desired is None:
                 raise ValueError("desired: a horizon controller without a task needs it")
@@ -858,9 +863,7 @@ class HorizonController:
             tc = self._task_cost(points)  # candidates searched in the plan's precision
         out = call_with_cpu_options(_replan_cpu, _replan, spec, s, tc, flat, self._key, self._calls)
         # One device-to-host read for the command, the plan and the info's scalars.
-        cmd, new_plan, host = _unpack_reply(
-            np.asarray(out), spec.obj.grasp.shape[0], s.horizon, s.iterations
-        )
+        cmd, new_plan, host = _unpack_reply(np.asarray(out), num_g, s.horizon, s.iterations)
         cmd = _within_speed_bound(np.asarray(cmd, dtype=float), spec.settings)
         self._calls += 1
         self._plan = np.asarray(new_plan, dtype=float)
